@@ -1,0 +1,211 @@
+"""The ``evls`` command line: argparse subcommands and logging set-up, nothing else.
+
+Every subcommand has ``--help``. A bad argument, config key, value or file prints one line
+naming it and exits with code 2 before anything starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, NoReturn
+
+from evls import __version__
+
+if TYPE_CHECKING:
+    from evls.sim.simulate import SimulateResult
+
+logger = logging.getLogger("evls")
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """A problem with what the user asked for: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (no usage dump) and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 1920x1080, not {text!r}"
+                                         ) from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise argparse.ArgumentTypeError(f"size {text!r} is out of range (16..8192 px)")
+    return w, h
+
+
+def _positive(kind: type[float] | type[int]) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, not {text}")
+        return v
+
+    return parse
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Write a synthetic dive folder with truth."""
+    from evls.sim.scene import SCENARIOS
+
+    if args.scenario not in SCENARIOS:
+        raise UsageError(f"unknown scenario {args.scenario!r} (choose from {', '.join(SCENARIOS)})")
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.force:
+        raise UsageError(f"{out} is not empty (use --force to overwrite)")
+    result = _run_simulation(out, args.scenario, args.seed, args.duration, args.fps, args.size)
+    print(_describe_simulation(result, args.scenario))
+    return 0
+
+
+def _run_simulation(out: Path, scenario: str, seed: int, duration: float, fps: float,
+                    size: tuple[int, int]) -> SimulateResult:
+    from tqdm import tqdm
+
+    from evls.sim.simulate import simulate
+
+    with tqdm(total=round(duration * fps), unit="frame", desc=f"simulate {scenario}",
+              disable=None, leave=False) as bar:
+        return simulate(out, scenario, seed, duration, fps, size,
+                        progress=lambda k, n: bar.update(1))
+
+
+def _describe_simulation(result: SimulateResult, scenario: str) -> str:
+    ms = 1e3 * result.render_s / max(result.frames, 1)
+    return (
+        f"{result.out}: simulated '{scenario}' dive — {result.frames} frames, "
+        f"{result.serial_lines} serial lines, {result.sonar_pings} sonar pings in "
+        f"{result.sonar_records} socket reads; took {result.total_s:.1f} s "
+        f"(rendering {ms:.1f} ms/frame)"
+    )
+
+
+def cmd_emulate(args: argparse.Namespace) -> int:
+    """Stand a dive's devices up as real endpoints."""
+    from evls.sim.emulate import run_emulator
+
+    dive = Path(args.dive)
+    if not dive.is_dir():
+        raise UsageError(f"{dive}: dive folder not found")
+    return run_emulator(dive, sonar_host=args.host, sonar_port=args.sonar_port,
+                        loop=args.loop)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The whole system on a simulated tank (for now: simulate the demo dive, cached)."""
+    cache = Path(os.environ.get("EVLS_CACHE", Path.home() / ".cache" / "evls")) / "demo-naraha-1"
+    if (cache / "dive.toml").exists():
+        print(f"{cache}: demo dive already simulated (cached)")
+    else:
+        result = _run_simulation(cache, "naraha", 1, 60.0, 15.0, (1920, 1080))
+        print(_describe_simulation(result, "naraha"))
+    print("The live daemon (evls run) is not yet available: the demo stops at the simulated dive.")
+    print(f"Stand its devices up with:  evls emulate {cache}")
+    return 0
+
+
+def _not_yet(name: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        raise UsageError(f"'evls {name}' is not yet available in EVLS {__version__}")
+
+    return run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The whole command line."""
+    p = _Parser(prog="evls", description="External Vision Localization System: overhead-camera "
+                "localization and sonar mapping for a small underwater robot.")
+    p.add_argument("--version", action="version", version=f"evls {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    s = sub.add_parser("run", help="the live daemon: sources, fusion, recording, viewer, "
+                       "calibration page")
+    s.add_argument("--config", required=True, help="configuration file (TOML)")
+    s.set_defaults(func=_not_yet("run"))
+
+    s = sub.add_parser("replay", help="process a dive folder headless")
+    s.add_argument("dive", help="dive folder")
+    s.add_argument("--calib", required=True, help="calibration folder (lens.toml, markers.toml)")
+    s.add_argument("--config", help="configuration file (TOML)")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--realtime", action="store_true", help="pace the replay as recorded")
+    s.set_defaults(func=_not_yet("replay"))
+
+    s = sub.add_parser("simulate", help="make a synthetic dive folder with truth")
+    s.add_argument("--out", required=True, help="dive folder to write")
+    s.add_argument("--scenario", default="naraha",
+                   help="clean, naraha, tilted or occluded (default naraha)")
+    s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    s.add_argument("--duration", type=_positive(float), default=60.0,
+                   help="dive length, s (default 60)")
+    s.add_argument("--fps", type=_positive(float), default=15.0,
+                   help="camera frame rate, Hz (default 15)")
+    s.add_argument("--size", type=_size, default=(1920, 1080),
+                   help="image size WxH, px (default 1920x1080)")
+    s.add_argument("--force", action="store_true", help="write into a non-empty folder")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("evaluate", help="score a run against a dive's truth")
+    s.add_argument("out", help="output folder of a replay")
+    s.add_argument("--dive", required=True, help="the simulated dive folder")
+    s.set_defaults(func=_not_yet("evaluate"))
+
+    s = sub.add_parser("calibrate-lens", help="chessboard images → lens.toml")
+    s.add_argument("images", nargs="+", help="chessboard images")
+    s.add_argument("--board", required=True, help="inner corners COLSxROWS, e.g. 9x6")
+    s.add_argument("--square", required=True, type=_positive(float), help="square size, m")
+    s.add_argument("--model", choices=["fisheye", "pinhole"], default="fisheye")
+    s.add_argument("--out", required=True, help="lens.toml to write")
+    s.set_defaults(func=_not_yet("calibrate-lens"))
+
+    s = sub.add_parser("demo", help="the whole system on a simulated tank, no hardware")
+    s.add_argument("--duration", type=_positive(float), help="stop after this many seconds")
+    s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("emulate", help="stand a dive's devices up as real endpoints (pty, TCP)")
+    s.add_argument("dive", help="dive folder")
+    s.add_argument("--host", default="127.0.0.1", help="sonar listen address (default 127.0.0.1)")
+    s.add_argument("--sonar-port", type=int, default=4040, help="sonar TCP port (default 4040)")
+    s.add_argument("--loop", action="store_true", help="start again at the end of the dive")
+    s.set_defaults(func=cmd_emulate)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``evls`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    from evls.config import ConfigError
+
+    try:
+        return int(args.func(args) or 0)
+    except (UsageError, ConfigError) as exc:
+        sys.stderr.write(f"evls {args.command}: error: {exc}\n")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130

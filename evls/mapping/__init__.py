@@ -1,0 +1,1 @@
+"""Sonar mapping: beams into the world, the voxel map, the debris report."""

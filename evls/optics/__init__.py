@@ -1,0 +1,1 @@
+"""Optics: the lens (pixel ⇄ ray), Snell refraction at the water surface, the refractive camera."""

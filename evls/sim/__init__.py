@@ -1,0 +1,1 @@
+"""The simulated tank: scene, trajectory, renderer, serial and sonar generators, emulators."""

@@ -1,0 +1,1 @@
+"""Sources: live devices and dive-folder files, one small interface per kind."""

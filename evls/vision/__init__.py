@@ -1,0 +1,1 @@
+"""Localization from the camera: LED detection and tracking."""
