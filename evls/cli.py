@@ -123,6 +123,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    """The live daemon (the config is checked first, so a bad file fails before anything)."""
+    from evls.config import load_config
+
+    load_config(args.config)
+    raise UsageError(f"'evls run' is not yet available in EVLS {__version__}")
+
+
 def _not_yet(name: str) -> Callable[[argparse.Namespace], int]:
     def run(args: argparse.Namespace) -> int:
         raise UsageError(f"'evls {name}' is not yet available in EVLS {__version__}")
@@ -142,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("run", help="the live daemon: sources, fusion, recording, viewer, "
                        "calibration page")
     s.add_argument("--config", required=True, help="configuration file (TOML)")
-    s.set_defaults(func=_not_yet("run"))
+    s.set_defaults(func=cmd_run)
 
     s = sub.add_parser("replay", help="process a dive folder headless")
     s.add_argument("dive", help="dive folder")

@@ -20,7 +20,6 @@ receiver would split it, and CR is stripped.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -159,13 +158,6 @@ def _inject_faults(
             raw = raw[: int(rng.integers(3, len(raw) - 1))]
         out.append((t, raw))
     return out
-
-
-def write_serial_log(path: Path, lines: list[tuple[float, bytes]]) -> None:
-    """Write ``serial.log``: one ``b"<t> <line>\\n"`` per received line (INTERFACES.md §4)."""
-    with open(path, "wb") as f:
-        for t, raw in lines:
-            f.write(f"{t:.6f} ".encode() + raw + b"\n")
 
 
 def depth_from_pressure(p_mbar: float, surface_mbar: float, density_kg_m3: float) -> float:

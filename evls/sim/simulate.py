@@ -32,13 +32,14 @@ import numpy as np
 
 from evls import __version__
 from evls.config import Config, SonarConfig, VehicleConfig, WaterConfig, config_to_toml
+from evls.divefiles import write_camera_csv, write_serial_log, write_sonar_bin
 from evls.optics.camera import RefractiveCamera, look_down_rotation
 from evls.optics.lens import Lens
 from evls.optics.markers import MarkerSpec, save_markers
 from evls.sim.render import Renderer, VehicleLook
 from evls.sim.scene import SCENARIOS, Scenario, make_scene
-from evls.sim.serial_gen import simulate_serial, write_serial_log
-from evls.sim.sonar_gen import SonarSim, simulate_sonar, write_sonar_bin, write_truth
+from evls.sim.serial_gen import simulate_serial
+from evls.sim.sonar_gen import SonarSim, simulate_sonar, write_truth
 from evls.sim.trajectory import Trajectory
 
 logger = logging.getLogger(__name__)
@@ -149,10 +150,7 @@ def simulate(
                 progress(k + 1, n)
     finally:
         writer.release()
-    with open(out / "camera.csv", "w") as f:
-        f.write("frame,t\n")
-        for k in range(n):
-            f.write(f"{k},{times[k]:.6f}\n")
+    write_camera_csv(out / "camera.csv", [float(t) for t in times])
     with open(out / "truth" / "poses.csv", "w") as f:
         f.write("t,x,y,z,yaw,roll,pitch\n")
         for k in range(n):
