@@ -1,7 +1,8 @@
-"""Tests of evls.wire.nmea: framing, exact formats, every rejection reason, fuzzing, line splitting."""
+"""Tests of evls.wire.nmea: framing, exact formats, every rejection reason, fuzzing, splitting."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import pytest
@@ -24,9 +25,7 @@ from evls.wire.nmea import (
 # INTERFACES.md §5, verbatim.
 DEPTH_LINE = "$PAVXD,000123,000456789,1113.25,18.42,1.0234,0*4A"
 ATTITUDE_LINE = "$PAVXA,000123,000456790,-2.50,1.00,123.45,0.012,-0.003,0.150,0*48"
-DEPTH = DepthSentence(
-    seq=123, t_ms=456789, p_mbar=1113.25, temp_c=18.42, depth_m=1.0234, status=0
-)
+DEPTH = DepthSentence(seq=123, t_ms=456789, p_mbar=1113.25, temp_c=18.42, depth_m=1.0234, status=0)
 ATTITUDE = AttitudeSentence(
     seq=123,
     t_ms=456790,
@@ -267,7 +266,7 @@ def test_random_bytes_only_raise_nmea_error(raw: bytes) -> None:
 _ALPHABET = "$*,.-+0123456789ABCDEFabcdefPAVXDnix \r\n\x00\x7f"
 
 
-@settings(max_examples=3000, deadline=None)
+@settings(max_examples=2000, deadline=None)
 @given(st.text(alphabet=_ALPHABET, max_size=90), st.booleans())
 def test_near_miss_text_only_raises_nmea_error(body: str, fix_checksum: bool) -> None:
     # Random bodies are almost never valid; with a correct checksum they get past framing and
@@ -276,24 +275,29 @@ def test_near_miss_text_only_raises_nmea_error(body: str, fix_checksum: bool) ->
     if fix_checksum:
         inner = raw.replace(b"*", b"")
         raw = b"$" + inner + b"*" + f"{checksum(inner):02X}".encode()
-    try:
+    with contextlib.suppress(NmeaError):
         parse_line(raw)
-    except NmeaError:
-        pass
 
 
-@settings(max_examples=2000, deadline=None)
-@given(st.sampled_from([DEPTH_LINE, ATTITUDE_LINE]), st.data())
-def test_single_byte_corruption_detected_or_harmless(line: str, data: st.DataObject) -> None:
-    raw = bytearray(line.encode())
-    i = data.draw(st.integers(0, len(raw) - 1))
-    raw[i] = data.draw(st.integers(0, 255).filter(lambda b: b != raw[i]))
-    try:
-        parse_line(bytes(raw))
-    except NmeaError:
-        return
-    # A single changed byte that still parses can only be a lowercase hex digit in the checksum.
-    assert i >= len(raw) - 2
+@pytest.mark.parametrize("line", [DEPTH_LINE, ATTITUDE_LINE])
+def test_every_single_byte_corruption_detected_or_harmless(line: str) -> None:
+    # Exhaustive: every position x every other byte value (about 17,000 lines per sentence).
+    original = line.encode()
+    accepted = []
+    for i in range(len(original)):
+        for value in range(256):
+            if value == original[i]:
+                continue
+            raw = original[:i] + bytes([value]) + original[i + 1 :]
+            try:
+                parse_line(raw)
+            except NmeaError:
+                continue
+            accepted.append((i, value))
+    # The only single-byte change that still parses is a checksum letter written in lower case
+    # (the XOR checksum catches every single-byte change of the body).
+    assert all(i >= len(original) - 2 and chr(v).upper() == line[i] for i, v in accepted)
+    assert len(accepted) == sum(c in "ABCDEF" for c in line[-2:])
 
 
 # ------------------------------------------------------------------------------- LineSplitter

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Final, Literal
+from typing import Final, Literal, NoReturn
 
 import numpy as np
 import numpy.typing as npt
@@ -37,6 +37,7 @@ __all__ = [
     "RANGE_CODES",
     "STEP_CODES",
     "TERMINATOR",
+    "BytesLike",
     "ImagenexError",
     "ProtocolOptions",
     "ReturnKind",
@@ -109,6 +110,8 @@ _MAGIC_LEN: Final[dict[bytes, int]] = {b"IMX": IMX_LEN, b"IPX": IPX_LEN}
 _SYNC_RE: Final = re.compile(rb"I[MP]X")
 
 FloatArray = npt.NDArray[np.float64]
+#: What the decoders accept (a ``bytearray`` slice of a receive buffer needs no copy to be passed).
+BytesLike = bytes | bytearray | memoryview
 
 
 class ImagenexError(ValueError):
@@ -279,9 +282,13 @@ def unpack_i14(b0: int, b1: int) -> tuple[int, bool, bool]:
 # Switch data command (host → head)
 
 
+def _fail(field: str, message: str) -> NoReturn:
+    raise ImagenexError(field, f"{field}: {message}")
+
+
 def _require(field: str, ok: bool, message: str) -> None:
     if not ok:
-        raise ImagenexError(field, f"{field}: {message}")
+        _fail(field, message)
 
 
 def _snap_int(name: str, value: float, scale: float, unit: str) -> int:
@@ -490,7 +497,7 @@ class SwitchCommand:
         return bytes(out)
 
     @classmethod
-    def parse(cls, data: bytes) -> SwitchCommand:
+    def parse(cls, data: BytesLike) -> SwitchCommand:
         """Parse and validate 27 command bytes (emulator side).
 
         Reserved bytes (2, 4, 6, 7, 9, 16–18, 24) and the unused bits of byte 5 are ignored: a real
@@ -694,7 +701,43 @@ def encode_return(ret: SonarReturn, options: ProtocolOptions = DEFAULT_OPTIONS) 
     return bytes(out)
 
 
-def decode_return(packet: bytes, options: ProtocolOptions = DEFAULT_OPTIONS) -> SonarReturn:
+#: Bytes of a return that :func:`_check_header` needs (magic … data bytes).
+_CHECKED_PREFIX: Final = 12
+
+
+def _check_header(p: bytes, expected: int) -> tuple[int, float, int]:
+    """Validate bytes 5–11 of a return whose magic says it is ``expected`` bytes long.
+
+    Needs only the first 12 bytes, so the stream parser can reject a false ``I?X`` in garbage as
+    soon as they arrive, instead of waiting for 283 bytes the head may never send (it replies once
+    per command). These checks run before the terminator check in :func:`decode_return` too, so a
+    bad packet gets the same error message whether it is rejected early or complete.
+
+    Returns:
+        ``(head count v, range in m, data-byte count)``.
+    """
+    b5, b6 = p[5], p[6]
+    if (b5 | b6) & 0x80:
+        _fail("head_position", f"bit7 set in {b5:02X} {b6:02X}")
+    v = _head_count(b5, b6)
+    if v > _HEAD_MAX:
+        _fail("head_position", f"count {v} > {_HEAD_MAX}")
+    code = p[7]
+    range_m = RANGE_CODES.get(code)
+    if range_m is None:
+        _fail("range_code", f"{code} not in table")
+    if (p[8] | p[9]) & 0x80:
+        _fail("profile_range", f"bit7 set in {p[8]:02X} {p[9]:02X}")
+    if (p[10] | p[11]) & 0x80:
+        _fail("data_bytes", f"bit7 set in {p[10]:02X} {p[11]:02X}")
+    n_echo = unpack_u14(p[10], p[11])
+    want = expected - HEADER_LEN - 1
+    if n_echo != want:
+        _fail("data_bytes", f"{n_echo}, {p[:3].decode()} needs {want}")
+    return v, range_m, n_echo
+
+
+def decode_return(packet: BytesLike, options: ProtocolOptions = DEFAULT_OPTIONS) -> SonarReturn:
     """Decode and validate one complete return packet.
 
     Args:
@@ -705,9 +748,10 @@ def decode_return(packet: bytes, options: ProtocolOptions = DEFAULT_OPTIONS) -> 
         The decoded return (angles in degrees, ranges in m).
 
     Raises:
-        ImagenexError: Naming the first bad field: ``magic`` (incl. ``IGX``, the 852/881 500-point
-            return), ``length``, ``terminator``, ``head_position``, ``profile_range`` or
-            ``data_bytes`` (bit7 set in a 7-bit packed byte, or a wrong count), ``range_code``.
+        ImagenexError: Naming the first bad field, checked in this order: ``magic`` (incl.
+            ``IGX``, the 852/881 500-point return), ``length``, ``head_position`` (bit7 set, or a
+            count above 1200), ``range_code`` (not in the table), ``profile_range`` (bit7 set),
+            ``data_bytes`` (bit7 set, or not 250/0), ``terminator`` (not 0xFC).
     """
     p = bytes(packet)
     magic = p[:3]
@@ -716,21 +760,12 @@ def decode_return(packet: bytes, options: ProtocolOptions = DEFAULT_OPTIONS) -> 
         if magic == b"IGX":
             raise ImagenexError("magic", "magic: IGX is a 500-point 852/881 return, not 831L")
         raise ImagenexError("magic", f"magic: {magic!r} is not IMX or IPX")
-    _require("length", len(p) == expected, f"{len(p)} bytes, {magic.decode()} needs {expected}")
-    _require("terminator", p[-1] == TERMINATOR, f"0x{p[-1]:02X} is not 0xFC")
-    b5, b6 = p[5], p[6]
-    _require("head_position", not (b5 | b6) & 0x80, f"bit7 set in {b5:02X} {b6:02X}")
-    v = _head_count(b5, b6)
-    _require("head_position", v <= _HEAD_MAX, f"count {v} > {_HEAD_MAX}")
-    code = p[7]
-    range_m = RANGE_CODES.get(code)
-    if range_m is None:
-        raise ImagenexError("range_code", f"range_code: {code} not in table")
-    _require("profile_range", not (p[8] | p[9]) & 0x80, f"bit7 set in {p[8]:02X} {p[9]:02X}")
-    _require("data_bytes", not (p[10] | p[11]) & 0x80, f"bit7 set in {p[10]:02X} {p[11]:02X}")
-    n_echo = unpack_u14(p[10], p[11])
-    want = expected - HEADER_LEN - 1
-    _require("data_bytes", n_echo == want, f"{n_echo}, {magic.decode()} needs {want}")
+    # Plain ifs rather than _require(): the messages are only formatted for bad packets.
+    if len(p) != expected:
+        _fail("length", f"{len(p)} bytes, {magic.decode()} needs {expected}")
+    v, range_m, n_echo = _check_header(p, expected)
+    if p[-1] != TERMINATOR:
+        _fail("terminator", f"0x{p[-1]:02X} is not 0xFC")
 
     status = p[4]
     acc, rng, frq, internal, cal = _STATUS_BITS[options.status_layout]
@@ -747,8 +782,8 @@ def decode_return(packet: bytes, options: ProtocolOptions = DEFAULT_OPTIONS) -> 
         internal_error=bool(status & internal),
         calibration_error=bool(status & cal),
         head_angle_deg=(v - _HEAD_ZERO) * 3 / 10,
-        clockwise=bool(b6 & 0x40),
-        range_code=code,
+        clockwise=bool(p[6] & 0x40),
+        range_code=p[7],
         range_m=range_m,
         profile_range_m=unpack_u14(p[8], p[9]) * options.profile_unit_m,
         data_bytes=n_echo,
@@ -765,11 +800,12 @@ class ReturnStreamParser:
     """Incremental TCP byte stream → returns, by length, resynchronising on ``I?X``.
 
     Bytes that cannot start a packet are skipped until the next ``IMX``/``IPX``. At a magic the
-    parser waits for the packet's full length (283 or 33 bytes) and decodes it; a packet that fails
-    validation is counted and the search resumes at its second byte, so a false ``I?X`` inside
-    garbage cannot swallow a real packet that follows. Decisions are only taken once the bytes that
-    decide them have arrived, so the output and the final counters do not depend on how the stream
-    is split into chunks. :meth:`feed` never raises.
+    parser checks the 12-byte header prefix as soon as it is in, then waits for the packet's full
+    length (283 or 33 bytes) and decodes it. A packet that fails validation (early or complete) is
+    counted and the search resumes at its second byte, so a false ``I?X`` inside garbage neither
+    swallows the real packet that follows nor delays it. Decisions are only taken once the bytes
+    that decide them have arrived, so the output, the counters and ``last_error`` do not depend on
+    how the stream is split into chunks. :meth:`feed` never raises.
 
     Invariant: ``bytes_in == sum of good packet lengths + bytes_skipped + pending``.
 
@@ -824,7 +860,7 @@ class ReturnStreamParser:
             self._buf.clear()
         self._hunting = False
 
-    def feed(self, t: float, data: bytes) -> list[tuple[float, SonarReturn]]:
+    def feed(self, t: float, data: BytesLike) -> list[tuple[float, SonarReturn]]:
         """Add one chunk of received bytes.
 
         Args:
@@ -837,8 +873,9 @@ class ReturnStreamParser:
         """
         out: list[tuple[float, SonarReturn]] = []
         buf = self._buf
+        before = len(buf)
         buf += data
-        self.bytes_in += len(data)
+        self.bytes_in += len(buf) - before
         pos = 0
         n = len(buf)
         while pos < n:
@@ -858,9 +895,12 @@ class ReturnStreamParser:
             self._skip(start - pos)
             pos = start
             length = IMX_LEN if buf[start + 1] == 0x4D else IPX_LEN
-            if n - start < length:
-                break  # wait for the rest of the packet
             try:
+                if n - start < length:
+                    if n - start < _CHECKED_PREFIX:
+                        break  # wait for the header
+                    _check_header(bytes(buf[start : start + _CHECKED_PREFIX]), length)
+                    break  # plausible so far: wait for the rest of the packet
                 ret = decode_return(buf[start : start + length], self.options)
             except ImagenexError as e:
                 self.bad_packets += 1

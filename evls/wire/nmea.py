@@ -26,6 +26,7 @@ from typing import Final, Literal
 __all__ = [
     "MAX_LINE_CHARS",
     "AttitudeSentence",
+    "BytesLike",
     "DepthSentence",
     "LineSplitter",
     "NmeaError",
@@ -41,6 +42,9 @@ __all__ = [
 MAX_LINE_CHARS: Final = 80
 
 NmeaErrorReason = Literal["framing", "checksum", "fields", "value", "length", "unknown"]
+
+#: What the parsers accept.
+BytesLike = bytes | bytearray | memoryview
 
 _DEPTH_ID: Final = "PAVXD"
 _ATTITUDE_ID: Final = "PAVXA"
@@ -272,7 +276,7 @@ _DEPTH_FLOATS: Final = ("p_mbar", "temp_c", "depth_m")
 _ATTITUDE_FLOATS: Final = ("roll_deg", "pitch_deg", "yaw_deg", "p_rad_s", "q_rad_s", "r_rad_s")
 
 
-def parse_line(raw: bytes) -> DepthSentence | AttitudeSentence:
+def parse_line(raw: BytesLike) -> DepthSentence | AttitudeSentence:
     """Parse one received line into a sentence.
 
     Checks, in this order: not empty; at most 80 characters once trailing CR/LF are stripped
@@ -385,7 +389,7 @@ class LineSplitter:
         self._buf.clear()
         self._discarding = False
 
-    def feed(self, data: bytes) -> list[bytes]:
+    def feed(self, data: BytesLike) -> list[bytes]:
         """Add received bytes and return the lines they complete.
 
         Args:
@@ -395,6 +399,8 @@ class LineSplitter:
             Complete lines in order, without CR/LF, empty lines skipped; an over-long line appears
             as its first ``max_len + 1`` bytes.
         """
+        if isinstance(data, memoryview):
+            data = data.tobytes()  # memoryview has no find()
         out: list[bytes] = []
         pos, n = 0, len(data)
         buf = self._buf
