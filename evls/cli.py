@@ -110,6 +110,51 @@ def cmd_emulate(args: argparse.Namespace) -> int:
                         loop=args.loop)
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Headless processing of a dive folder."""
+    from tqdm import tqdm
+
+    from evls.calibration import CalibrationError
+    from evls.config import load_config
+    from evls.divefiles import read_camera_csv
+    from evls.replay import replay
+    from evls.sources.dive import DiveError
+
+    cfg = load_config(args.config)
+    dive = Path(args.dive)
+    if not dive.is_dir():
+        raise UsageError(f"{dive}: dive folder not found")
+    csv = dive / "camera.csv"
+    total = len(read_camera_csv(csv).rows) if csv.exists() else None
+    try:
+        with tqdm(total=total, unit="frame", desc="replay", disable=None, leave=False) as bar:
+            result = replay(dive, Path(args.calib), cfg, Path(args.out), args.realtime,
+                            progress=bar.update)
+    except (CalibrationError, DiveError) as exc:
+        raise UsageError(str(exc)) from None
+    s = result.summary
+    print(f"{result.out}: {s['frames']} frames in {result.wall_s:.1f} s "
+          f"({s['timings']['frames_per_s']} frames/s); fixes {s['fixes']}, predicted "
+          f"{s['predicted']}, lost {s['lost']}; serial ok {s['serial_lines_ok']}, bad "
+          f"{s['serial_lines_bad']}")
+    for note in s["problems"]:
+        print(f"note: {note}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Score a run against a simulated dive's truth."""
+    from evls.evaluate import EvaluateError, evaluate, format_report
+
+    try:
+        result = evaluate(Path(args.out), Path(args.dive))
+    except EvaluateError as exc:
+        raise UsageError(str(exc)) from None
+    print(format_report(result))
+    print(f"wrote {Path(args.out) / 'eval.json'} and {Path(args.out) / 'eval.png'}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """The whole system on a simulated tank (for now: simulate the demo dive, cached)."""
     cache = Path(os.environ.get("EVLS_CACHE", Path.home() / ".cache" / "evls")) / "demo-naraha-1"
@@ -129,6 +174,41 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     load_config(args.config)
     raise UsageError(f"'evls run' is not yet available in EVLS {__version__}")
+
+
+def cmd_calibrate_lens(args: argparse.Namespace) -> int:
+    """Chessboard images → lens.toml: one line per image, then RMS, K and D."""
+    from evls.optics.calibrate import (
+        CalibrationError,
+        calibrate_lens,
+        describe,
+        expand_images,
+        parse_board,
+    )
+
+    out = Path(args.out)
+    try:
+        board = parse_board(args.board)
+        images = expand_images(args.images)
+        if not images:
+            raise UsageError(f"no images found in {' '.join(args.images)}")
+        if out.is_dir():
+            raise UsageError(f"{out}: is a folder, not a lens.toml to write")
+        if not out.parent.is_dir():
+            raise UsageError(f"{out.parent}: folder not found (cannot write {out})")
+        if not os.access(out.parent, os.W_OK):
+            raise UsageError(f"{out.parent}: folder not writable (cannot write {out})")
+        result = calibrate_lens(images, board, args.square, args.model,
+                                fix_aspect=args.fix_aspect)
+    except CalibrationError as exc:
+        raise UsageError(str(exc)) from None
+    print("\n".join(describe(result)))
+    try:
+        result.lens.save(out)
+    except OSError as exc:
+        raise UsageError(f"{out}: cannot write ({exc.strerror or exc})") from None
+    print(f"wrote {out}")
+    return 0
 
 
 def _not_yet(name: str) -> Callable[[argparse.Namespace], int]:
@@ -158,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", help="configuration file (TOML)")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--realtime", action="store_true", help="pace the replay as recorded")
-    s.set_defaults(func=_not_yet("replay"))
+    s.set_defaults(func=cmd_replay)
 
     s = sub.add_parser("simulate", help="make a synthetic dive folder with truth")
     s.add_argument("--out", required=True, help="dive folder to write")
@@ -177,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("evaluate", help="score a run against a dive's truth")
     s.add_argument("out", help="output folder of a replay")
     s.add_argument("--dive", required=True, help="the simulated dive folder")
-    s.set_defaults(func=_not_yet("evaluate"))
+    s.set_defaults(func=cmd_evaluate)
 
     s = sub.add_parser("calibrate-lens", help="chessboard images → lens.toml")
     s.add_argument("images", nargs="+", help="chessboard images")
@@ -185,7 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--square", required=True, type=_positive(float), help="square size, m")
     s.add_argument("--model", choices=["fisheye", "pinhole"], default="fisheye")
     s.add_argument("--out", required=True, help="lens.toml to write")
-    s.set_defaults(func=_not_yet("calibrate-lens"))
+    s.add_argument("--fix-aspect", action="store_true",
+                   help="pinhole only: keep fx = fy (OpenCV CALIB_FIX_ASPECT_RATIO)")
+    s.set_defaults(func=cmd_calibrate_lens)
 
     s = sub.add_parser("demo", help="the whole system on a simulated tank, no hardware")
     s.add_argument("--duration", type=_positive(float), help="stop after this many seconds")

@@ -1,0 +1,65 @@
+"""Output files of a run (INTERFACES.md §7): ``poses.csv`` and ``summary.json``."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, TextIO
+
+from evls.fusion import Pose
+
+POSES_HEADER = "t,x,y,z,yaw,roll,pitch,status"
+
+
+class PosesWriter:
+    """Writes ``poses.csv`` row by row: ``t,x,y,z,yaw,roll,pitch,status`` (m, rad); a ``lost``
+    row leaves x..pitch empty."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._f: TextIO = open(self.path, "w", newline="")  # noqa: SIM115 — closed in close()
+        self._f.write(POSES_HEADER + "\n")
+        self.rows = 0
+
+    def write(self, pose: Pose) -> None:
+        """Append one row."""
+        if pose.status == "lost" or not math.isfinite(pose.x):
+            self._f.write(f"{pose.t:.6f},,,,,,,lost\n")
+        else:
+            vals = (pose.x, pose.y, pose.z, pose.yaw, pose.roll, pose.pitch)
+            self._f.write(f"{pose.t:.6f}," + ",".join(f"{v:.6f}" for v in vals)
+                          + f",{pose.status}\n")
+        self.rows += 1
+
+    def flush(self) -> None:
+        """Push written rows to the OS (a crash then loses nothing written before)."""
+        self._f.flush()
+
+    def close(self) -> None:
+        """Flush and close."""
+        self._f.close()
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write JSON via a temporary file and rename, so a reader never sees half a file."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, path)
+
+
+def read_poses_csv(path: Path) -> list[Pose]:
+    """Read a ``poses.csv`` back (for evaluate and tests)."""
+    out: list[Pose] = []
+    lines = Path(path).read_text().splitlines()
+    if not lines or lines[0] != POSES_HEADER:
+        raise ValueError(f"{path}: not a poses.csv (header {POSES_HEADER!r} expected)")
+    for line in lines[1:]:
+        f = line.split(",")
+        if f[7] == "lost":
+            out.append(Pose(float(f[0]), *(math.nan,) * 6, "lost"))  # type: ignore[arg-type]
+        else:
+            out.append(Pose(float(f[0]), *(float(v) for v in f[1:7]), f[7]))  # type: ignore[arg-type]
+    return out

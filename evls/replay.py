@@ -1,0 +1,75 @@
+"""``evls replay``: the pipeline over a dive folder, as fast as the machine allows (or paced).
+
+Writes ``poses.csv`` (one row per frame) and ``summary.json`` (INTERFACES.md §7) into the output
+folder. The dive's inputs are taken from the folder whatever the config's sources say; the rest of
+the config (vehicle, water, pose method) applies.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from evls import __version__
+from evls.calibration import load_calibration
+from evls.config import Config
+from evls.outputs import PosesWriter, write_json_atomic
+from evls.pipeline import Pipeline
+from evls.samples import Frame
+from evls.sources.dive import DiveReader
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """What a replay produced."""
+
+    out: Path
+    frames: int
+    wall_s: float
+    summary: dict[str, Any]
+
+
+def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool = False,
+           progress: Any = None) -> ReplayResult:
+    """Run the pipeline over ``dive`` into ``out`` (created)."""
+    calib = load_calibration(calib_dir)
+    reader = DiveReader(dive)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pipeline = Pipeline(cfg, calib)
+    writer = PosesWriter(out / "poses.csv")
+    t_wall0 = time.perf_counter()
+    t_data0: float | None = None
+    try:
+        for sample in reader.samples():
+            if realtime:
+                if t_data0 is None:
+                    t_data0 = sample.t
+                wait = (sample.t - t_data0) - (time.perf_counter() - t_wall0)
+                if wait > 0:
+                    time.sleep(wait)
+            for pose in pipeline.feed(sample):
+                writer.write(pose)
+            if progress is not None and isinstance(sample, Frame):
+                progress(1)
+        for pose in pipeline.finish():
+            writer.write(pose)
+    finally:
+        writer.close()
+    wall = time.perf_counter() - t_wall0
+    summary = pipeline.summary()
+    summary["dive"] = str(dive)
+    summary["problems"] = reader.problems.notes
+    summary["timings"] = {"wall_s": round(wall, 3),
+                          "frames_per_s": round(summary["frames"] / wall, 2) if wall > 0 else None}
+    summary["versions"] = {"evls": __version__, "python": platform.python_version(),
+                           "opencv": cv2.__version__, "numpy": np.__version__}
+    summary["settings"] = cfg.model_dump(mode="json")
+    write_json_atomic(out / "summary.json", summary)
+    return ReplayResult(out, summary["frames"], wall, summary)
