@@ -217,15 +217,18 @@ def load_config(path: Path | str | None) -> Config:
     return parse_config(data, str(path))
 
 
-def config_to_toml(cfg: Config, sections: tuple[str, ...] | None = None) -> str:
-    """Render ``cfg`` (or some of its sections) as TOML that :func:`load_config` reads back."""
+def config_to_toml(cfg: Config, sections: tuple[str, ...] | None = None,
+                   skip: frozenset[str] = frozenset()) -> str:
+    """Render ``cfg`` (or some of its sections, without the keys in ``skip``) as TOML that
+    :func:`load_config` reads back."""
     lines: list[str] = []
     for name, section in cfg:
         if sections is not None and name not in sections:
             continue
         lines.append(f"[{name}]")
         for key, value in section:
-            lines.append(f"{key} = {_toml_value(value)}")
+            if key not in skip:
+                lines.append(f"{key} = {_toml_value(value)}")
         lines.append("")
     return "\n".join(lines)
 

@@ -139,7 +139,9 @@ def _inject_faults(
     out: list[tuple[float, bytes]] = []
     dur = t_end - t_start
     silence_at = t_start + dur * float(rng.uniform(0.3, 0.7))
-    bursts = sorted(float(t) for t in rng.uniform(t_start + 1, t_end - 1, max(1, round(dur / 40))))
+    n_bursts = max(1, round(dur / 40)) if dur > 4.0 else 0
+    bursts = sorted(float(t) for t in rng.uniform(t_start + 1, t_end - 1, n_bursts)) if n_bursts \
+        else []
     for t, raw in lines:
         if silence_at <= t < silence_at + 2.0:
             continue  # the line went quiet (a loose connector)

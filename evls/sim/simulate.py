@@ -44,6 +44,9 @@ from evls.sim.trajectory import Trajectory
 
 logger = logging.getLogger(__name__)
 
+_NOT_DIVE_SETTINGS = frozenset({"source", "device", "file", "timeout_s", "reconnect_max_s"})
+"""Config keys that say where a device is, not what it did: left out of a dive's config.toml."""
+
 T0 = 0.5
 """Host time of the first frame, s: a recorded dive's clock starts near 0."""
 
@@ -193,11 +196,14 @@ def simulate(
     save_markers(out / "calib" / "markers.toml", clicked,
                  "Operator clicks (within 3 px of the true centres), simulated by evls simulate.")
     save_markers(out / "truth" / "markers.toml", exact, "Exact projected marker centres.")
+    # The operator measured the surface pressure before the dive (to ~0.2 mbar, ~2 mm).
+    surface = round(serial_truth.surface_mbar + float(rng.normal(0.0, 0.2)), 2)
     cfg = Config(vehicle=vehicle, sonar=sonar_cfg,
-                 water=WaterConfig(density_kg_m3=serial_truth.density_kg_m3))
+                 water=WaterConfig(density_kg_m3=serial_truth.density_kg_m3,
+                                   surface_mbar=surface))
     (out / "config.toml").write_text(
         "# Settings of this simulated dive (evls simulate).\n"
-        + config_to_toml(cfg, ("vehicle", "sonar", "water")))
+        + config_to_toml(cfg, ("vehicle", "sonar", "water"), skip=_NOT_DIVE_SETTINGS))
     (out / "truth" / "scene.json").write_text(json.dumps(scene.to_json(), indent=2))
     (out / "truth" / "camera.json").write_text(json.dumps({
         "center": camera.center.tolist(),
