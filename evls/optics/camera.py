@@ -50,8 +50,17 @@ class RefractiveCamera:
         return self.lens.unproject(px) @ self.R_map_cam.T
 
     def point_at_height(self, px: npt.ArrayLike, z: npt.ArrayLike) -> FloatArray:
-        """Raw pixels (N, 2) → the points at height ``z`` (≤ 0, m) that they see, in ``map``."""
-        return underwater_point_at_depth(self.center, self.rays(px), z, self.n)
+        """Raw pixels (N, 2) → the points at height ``z`` (m, ``map``) that they see: through the
+        refracting surface for z < 0, along the straight ray in air for z ≥ 0."""
+        rays = self.rays(px)
+        zt = np.broadcast_to(np.asarray(z, dtype=np.float64), rays.shape[:1])
+        out = underwater_point_at_depth(self.center, rays, np.minimum(zt, 0.0), self.n)
+        dry = zt >= 0
+        if np.any(dry):
+            with np.errstate(invalid="ignore", divide="ignore"):
+                k = (zt[dry] - self.center[2]) / rays[dry, 2]
+            out[dry] = self.center + k[:, None] * rays[dry]
+        return out
 
 
 def look_down_rotation(tilt_rad: float = 0.0, tilt_azimuth_rad: float = 0.0,

@@ -94,10 +94,11 @@ def _solve_surface_radius(h: float, d: FloatArray, D: FloatArray, n: float) -> F
         hi = np.where(f >= 0, r, hi)
         step = f / df
         r_new = r - step
-        # Newton when it stays in the bracket, bisection otherwise.
-        bad = (r_new <= lo) | (r_new >= hi)
+        # Newton when it stays in the bracket, bisection otherwise. A converged step may land
+        # on a bracket end exactly: that is not a reason to bisect.
+        done = np.abs(step) < 1e-13
+        bad = ((r_new < lo) | (r_new > hi)) & ~done
         r_new = np.where(bad, 0.5 * (lo + hi), r_new)
-        done = np.abs(r_new - r) < 1e-13
         r = r_new
         if np.all(done):
             break
