@@ -131,9 +131,12 @@ class PoseConfig(_Section):
 
 
 class CalibrationConfig(_Section):
-    """``[calibration]``: the folder holding ``lens.toml`` and ``markers.toml``."""
+    """``[calibration]``: the folder holding ``lens.toml`` and ``markers.toml``, and how the
+    marker centres are refined at start."""
 
     dir: str = "calib"
+    refine_frames: Annotated[int, Field(ge=1, le=1000)] = 20
+    refine_every: Annotated[int, Field(ge=1, le=100)] = 3
 
 
 class ViewerConfig(_Section):

@@ -84,6 +84,9 @@ class FusionSettings:
     predict_s: float = 2.0  # how long to bridge a gap in the fixes before "lost"
     offset_window_s: float = 120.0  # window of the yaw-offset line fit
     history_s: float = 30.0  # how far back pose_at(t) can interpolate
+    depth_window_s: float = 0.25  # half-width of the depth line fit
+    depth_stale_s: float = 0.3  # no depth reading for this long: the pose is "predicted"
+    depth_lost_s: float = 0.6  # ... and for this long: "lost" (z would be a guess)
 
 
 class _Series:
@@ -178,9 +181,45 @@ class Fusion:
         self.counters.attitude_samples += 1
 
     def depth_at(self, t: float) -> float | None:
-        """Depth of the depth sensor at t (m), or None before the first reading."""
-        d = self._depth.at(t)
-        return None if d is None else d[0]
+        """Depth of the depth sensor at t (m), or None before the first reading.
+
+        A straight line fitted to the readings within :attr:`FusionSettings.depth_window_s` of t:
+        the pressure sensor's ~2 mm noise averages down over the ~10 readings while a steady
+        descent (a line) is followed without lag.
+        """
+        series = self._depth
+        if not series.t:
+            return None
+        w = self.s.depth_window_s
+        lo = bisect.bisect_left(series.t, t - w)
+        hi = bisect.bisect_right(series.t, t + w)
+        if hi - lo < 3:
+            # A gap in the serial stream: extrapolate the line through the last readings (the
+            # pose is marked "predicted" meanwhile, see pose_at).
+            hi = bisect.bisect_right(series.t, t)
+            lo = bisect.bisect_left(series.t, series.t[hi - 1] - 2 * w) if hi else 0
+            if hi - lo < 3:
+                d = series.at(t)
+                return None if d is None else d[0]
+        # Least-squares line in closed form (np.polyfit costs ~10× more per frame).
+        n = sx = sy = sxx = sxy = 0.0
+        for i in range(lo, hi):
+            x = series.t[i] - t
+            y = series.v[i][0]
+            n += 1.0
+            sx += x
+            sy += y
+            sxx += x * x
+            sxy += x * y
+        det = n * sxx - sx * sx
+        if det <= 1e-12:
+            return sy / n
+        return (sy * sxx - sx * sxy) / det
+
+    def depth_age(self, t: float) -> float:
+        """How long before t the last depth reading was taken (s; ∞ before the first)."""
+        i = bisect.bisect_right(self._depth.t, t)
+        return t - self._depth.t[i - 1] if i else math.inf
 
     def attitude_at(self, t: float) -> tuple[float, float, float | None]:
         """``(roll, pitch, imu_yaw_flu)`` at t (rad); zeros/None before the first reading."""
@@ -315,6 +354,11 @@ class Fusion:
         if yaw is None:
             yaw = st[-1].yaw
         status: Status = "ok" if age <= self.s.fix_gap_s and fix_kind == "both" else "predicted"
+        depth_age = self.depth_age(t)
+        if depth_age > self.s.depth_lost_s:
+            return Pose(t, math.nan, math.nan, math.nan, math.nan, roll, pitch, "lost")
+        if depth_age > self.s.depth_stale_s:
+            status = "predicted"  # the serial line has gone quiet: z is extrapolated
         # z of base_link from the depth sensor's depth and where the sensor sits on the body.
         R = rpy_to_matrix(roll, pitch, yaw)
         z = -depth - float((R @ np.asarray(self.s.depth_sensor))[2])

@@ -19,16 +19,19 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import numpy as np
+
 from evls.calibration import Calibration
 from evls.config import Config
 from evls.fusion import Fusion, FusionSettings, Pose
+from evls.geometry import rpy_to_matrix
 from evls.optics.camera import RefractiveCamera
 from evls.optics.camera_fit import CameraFit
 from evls.optics.cube import CubeLocalizer
-from evls.optics.disc import refine_markers
+from evls.optics.disc import MarkerAverager
 from evls.optics.led_pose import solve_pose, solve_position_one_led
 from evls.samples import Chunk, Frame, Line, Sample
-from evls.vision.leds import LedTracker
+from evls.vision.leds import ExpectedLeds, LedTracker
 from evls.wire.nmea import AttitudeSentence, DepthSentence, NmeaError, parse_line
 
 logger = logging.getLogger(__name__)
@@ -43,13 +46,40 @@ class RefractiveLocalizer:
 
     def both(self, red_px: tuple[float, float], green_px: tuple[float, float], depth_m: float,
              roll: float, pitch: float) -> tuple[float, float, float, float]:
-        return solve_pose(self.camera, red_px, green_px, depth_m, roll, pitch,
-                          self.v.led_red, self.v.led_green, self.v.depth_sensor)
+        p = solve_pose(self.camera, red_px, green_px, depth_m, roll, pitch,
+                       self.v.led_red, self.v.led_green, self.v.depth_sensor)
+        return p.x, p.y, p.z, p.yaw
 
     def one(self, px: tuple[float, float], which: Literal["red", "green"], depth_m: float,
             roll: float, pitch: float, yaw: float) -> tuple[float, float, float]:
-        return solve_position_one_led(self.camera, px, which, depth_m, roll, pitch, yaw,
-                                      self.v.led_red, self.v.led_green, self.v.depth_sensor)
+        p = solve_position_one_led(self.camera, px, which, depth_m, roll, pitch, yaw,
+                                   self.v.led_red, self.v.led_green, self.v.depth_sensor)
+        return p.x, p.y, p.z
+
+
+class CubeAdapter:
+    """The paper's perspective-cube method behind the same interface (the baseline)."""
+
+    def __init__(self, cube: CubeLocalizer, cfg: Config) -> None:
+        self.cube = cube
+        self.v = cfg.vehicle
+
+    def both(self, red_px: tuple[float, float], green_px: tuple[float, float], depth_m: float,
+             roll: float, pitch: float) -> tuple[float, float, float, float]:
+        p = self.cube.solve_pose(red_px, green_px, depth_m, roll, pitch, self.v.led_red,
+                                 self.v.led_green, self.v.depth_sensor)
+        return p.x, p.y, p.z, p.yaw
+
+    def one(self, px: tuple[float, float], which: Literal["red", "green"], depth_m: float,
+            roll: float, pitch: float, yaw: float) -> tuple[float, float, float]:
+        R = rpy_to_matrix(roll, pitch, yaw)
+        led = np.asarray(self.v.led_red if which == "red" else self.v.led_green)
+        sensor = np.asarray(self.v.depth_sensor)
+        z_base = -depth_m - float((R @ sensor)[2])
+        off = R @ led
+        xy = self.cube.locate(np.asarray(px, dtype=float).reshape(1, 2),
+                              np.array([-(z_base + off[2])]))[0]
+        return float(xy[0] - off[0]), float(xy[1] - off[1]), z_base
 
 
 @dataclass
@@ -83,7 +113,7 @@ class Pipeline:
         self.cfg = cfg
         self.calib = calib
         self.counters = PipelineCounters()
-        self.tracker = LedTracker()
+        self.tracker = LedTracker(expect=self._expect)
         self.fit: CameraFit | None = None
         self.fusion: Fusion | None = None
         self._pending: deque[_Pending] = deque()
@@ -91,17 +121,31 @@ class Pipeline:
         self._last_att_t = -math.inf
         self._latest_t = -math.inf
         self._pre_fusion: list[Line] = []
+        self._averager = MarkerAverager(calib.markers, calib.lens, cfg.water.refractive_index)
 
     # ---------------------------------------------------------------- set-up
-    def _start(self, frame: Frame) -> None:
-        """Refine the clicked markers on the first frame and fit the camera."""
+    def _calibrate(self, frame: Frame | None) -> None:
+        """Refine the markers over the first frames, then fit the camera and start fusing.
+
+        Every ``refine_every``-th of the first frames refines the marker discs
+        (:class:`MarkerAverager`: medians, glare-touched frames dropped); after
+        ``refine_frames`` of them (or at the end of the input) the camera is fitted to the
+        medians. Until then LEDs are still detected and the frames wait to be fused.
+        """
+        c = self.cfg.calibration
+        if frame is not None and frame.index % c.refine_every == 0:
+            self._averager.add(frame.image)
+        if self._averager.frames == 0 or (frame is not None
+                                          and self._averager.frames < c.refine_frames):
+            return
         cfg = self.cfg
-        n = cfg.water.refractive_index
-        refined, fit = refine_markers(frame.image, self.calib.markers, self.calib.lens, n)
+        refined, fit = self._averager.result()
         self.fit = fit
         self.refined_markers = refined
         if cfg.pose.method == "cube":
-            loc: Any = CubeLocalizer(self.calib.lens, refined, self.calib.marker_depth_m, cfg)
+            loc: Any = CubeAdapter(
+                CubeLocalizer(self.calib.lens, [m for m in refined if m.pixel is not None],
+                              self.calib.marker_depth_m), cfg)
         else:
             loc = RefractiveLocalizer(fit.camera, cfg)
         self.fusion = Fusion(loc, FusionSettings(
@@ -130,12 +174,42 @@ class Pipeline:
 
     def finish(self) -> list[Pose]:
         """End of input: fuse whatever frames are still waiting."""
-        return self._drain(final=True)
+        if self.fusion is None:
+            self._calibrate(None)
+        out = self._drain(final=True)
+        # Frames that arrived before any calibration frame could be used have no pose.
+        out += [Pose(p.t, *(math.nan,) * 6, "lost") for p in self._pending]  # type: ignore[arg-type]
+        self._pending.clear()
+        return out
+
+    def _expect(self, t: float) -> ExpectedLeds | None:
+        """Where the fusion expects the strips at time t (windows and the pair gate)."""
+        if self.fusion is None or self.fit is None:
+            return None
+        pose = self.fusion.pose_at(t)
+        if pose.status == "lost":
+            return None
+        v = self.cfg.vehicle
+        R = pose.R_map_base()
+        pos = pose.position()
+        half = np.array([0.0, 0.04, 0.0])  # a strip's half length along body y
+        pts = np.array([v.led_red, v.led_green, np.add(v.led_red, half), np.subtract(
+            v.led_red, half)])
+        px = self.fit.camera.project(pos + pts @ R.T)
+        if not np.all(np.isfinite(px)):
+            return None
+        return ExpectedLeds(
+            red_px=(float(px[0, 0]), float(px[0, 1])),
+            green_px=(float(px[1, 0]), float(px[1, 1])),
+            separation_px=float(np.linalg.norm(px[0] - px[1])),
+            separation_tol_px=max(3.0, 0.15 * float(np.linalg.norm(px[0] - px[1]))),
+            strip_length_px=float(np.linalg.norm(px[2] - px[3])),
+        )
 
     def _on_frame(self, frame: Frame) -> None:
         self.counters.frames += 1
         if self.fusion is None:
-            self._start(frame)
+            self._calibrate(frame)
         det = self.tracker.detect(frame.t, frame.image)
         self._pending.append(_Pending(
             frame.t,
@@ -154,13 +228,16 @@ class Pipeline:
             c.last_serial_error = str(exc)
             return
         self.counters.serial_ok += 1
+        # The sensor sampled before the line was sent: at 8N1 a line of L characters (plus CRLF)
+        # takes 10·(L + 2)/baud s on the wire (~6 ms at 115200), and it is stamped on arrival.
+        t = line.t - 10.0 * (len(line.raw) + 2) / self.cfg.serial.baudrate
         if isinstance(s, DepthSentence):
-            self.fusion.add_pressure(line.t, s.p_mbar)
-            self._last_depth_t = line.t
+            self.fusion.add_pressure(t, s.p_mbar)
+            self._last_depth_t = t
             self.counters.depth_lines += 1
         elif isinstance(s, AttitudeSentence):
-            self.fusion.add_attitude(line.t, s.roll_deg, s.pitch_deg, s.yaw_deg)
-            self._last_att_t = line.t
+            self.fusion.add_attitude(t, s.roll_deg, s.pitch_deg, s.yaw_deg)
+            self._last_att_t = t
             self.counters.attitude_lines += 1
 
     def _drain(self, final: bool) -> list[Pose]:
@@ -204,6 +281,14 @@ class Pipeline:
                 else math.degrees(self.fusion.yaw_offset_at(self._latest_t) or 0.0),
             }
         if self.fit is not None:
-            out["calibration"] = self.fit.report()
+            fit = self.fit
+            out["calibration"] = {
+                "rms_px": round(float(fit.rms_px), 4),
+                "markers": {m.name: {"px": round(float(e), 4), "mm": round(float(mm), 3),
+                                     "pixel": [round(float(v), 3) for v in (m.pixel or ())]}
+                            for m, e, mm in zip(fit.markers, fit.error_px, fit.error_mm,
+                                                strict=True)},
+                "camera_center_m": [round(float(v), 5) for v in fit.camera.center],
+            }
         return out
 

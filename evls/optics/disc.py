@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -529,3 +530,84 @@ def refine_markers(
         current = refined
         fit = fit_camera(lens, current, n, initial=fit.camera)
     return current, fit
+
+
+class MarkerAverager:
+    """Marker centres refined over many frames, robust to glare and ripple.
+
+    One frame is not enough where the surface moves: ripple shifts the lower discs' images by
+    up to a pixel from frame to frame, and a specular glint can sit on a disc for seconds (at
+    Naraha one covered P4' and moved its refined centre by 7 px). So each marker is refined on
+    many frames with the current camera's bias model, frames where it is touched by saturated
+    glare or where its blob's area disagrees with the predicted disc are dropped, and the
+    median of the rest is its centre.
+
+    Args:
+        markers: markers with clicked (or previously refined) pixels.
+        lens: the camera's intrinsics.
+        n: refractive index of the water.
+        diameter_m: disc diameter, m.
+        glare_dn: a pixel whose three channels all exceed this is glare.
+    """
+
+    def __init__(self, markers: Sequence[MarkerSpec], lens: Lens, n: float = N_WATER, *,
+                 diameter_m: float = 0.3, glare_dn: float = 235.0) -> None:
+        self.lens = lens
+        self.n = n
+        self.diameter_m = diameter_m
+        self.glare_dn = glare_dn
+        self.markers = [m for m in markers if m.pixel is not None]
+        self.samples: dict[str, list[tuple[float, float]]] = {m.name: [] for m in self.markers}
+        self.rejected: dict[str, int] = {m.name: 0 for m in self.markers}
+        self.fit: CameraFit | None = None
+        self.frames = 0
+
+    def add(self, image_bgr: npt.NDArray[np.generic]) -> None:
+        """Refine every marker on one more frame."""
+        if self.fit is None:
+            refined, self.fit = refine_markers(image_bgr, self.markers, self.lens, self.n,
+                                               diameter_m=self.diameter_m)
+            self.markers = refined
+        self.frames += 1
+        others = [(m.world, self.diameter_m) for m in self.markers]
+        camera = self.fit.camera
+        for m in self.markers:
+            assert m.pixel is not None
+            d = refine_disc(image_bgr, m.pixel, camera, m.world, self.diameter_m, others=others)
+            if d is None or not self._clean(image_bgr, d):
+                self.rejected[m.name] += 1
+                continue
+            self.samples[m.name].append(d.center_px)
+
+    def _clean(self, image: npt.NDArray[np.generic], d: DiscFit) -> bool:
+        if d.predicted_area_px is None or not 0.85 <= d.area_px / d.predicted_area_px <= 1.15:
+            return False
+        r = int(math.sqrt(d.predicted_area_px / math.pi) * 1.3) + 3
+        u, v = (round(c) for c in d.centroid_px)
+        h, w = image.shape[:2]
+        win = np.asarray(image[max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)])
+        return not bool(np.any(win.min(axis=2) > self.glare_dn))
+
+    def result(self, min_samples: int = 3) -> tuple[list[MarkerSpec], CameraFit]:
+        """Median centres and the camera fitted to them.
+
+        A marker with fewer than ``min_samples`` clean frames (glare sat on it the whole time)
+        is left out of the fit — seven good markers beat eight with one wrong by pixels — and
+        returned without a pixel; if that would leave fewer than six, every marker keeps its
+        best single-frame centre instead.
+        """
+        if self.fit is None:
+            raise ValueError("no frame added")
+        out: list[MarkerSpec] = []
+        for m in self.markers:
+            pts = self.samples[m.name]
+            if len(pts) >= min_samples:
+                med = np.median(np.asarray(pts), axis=0)
+                out.append(MarkerSpec(m.name, m.world, (float(med[0]), float(med[1]))))
+            else:
+                logger.warning("marker %s: only %d clean frames of %d; left out of the fit",
+                               m.name, len(pts), self.frames)
+                out.append(MarkerSpec(m.name, m.world, None))
+        if sum(m.pixel is not None for m in out) < 6:
+            out = list(self.markers)
+        return out, fit_camera(self.lens, out, self.n, initial=self.fit.camera)
