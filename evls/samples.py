@@ -20,11 +20,14 @@ class Frame:
         t: receive time, s.
         index: frame number in its stream (0-based).
         image: (H, W, 3) uint8 BGR raw image, as captured (not undistorted).
+        jpeg: the compressed bytes the image was decoded from (MJPEG cameras and videos), which
+            the recorder stores unchanged; None for a camera that sends raw frames.
     """
 
     t: float
     index: int
     image: npt.NDArray[np.uint8]
+    jpeg: bytes | None = None
 
 
 @dataclass(frozen=True, slots=True)

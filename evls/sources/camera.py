@@ -33,6 +33,7 @@ import numpy.typing as npt
 from evls.divefiles import read_camera_csv
 from evls.samples import Frame
 from evls.sources.base import Backoff, Overflow, PlaybackClock, SourceError, ThreadedSource
+from evls.video import VideoReader
 
 __all__ = ["FileCamera", "LiveCamera"]
 
@@ -87,13 +88,10 @@ class LiveCamera(ThreadedSource[Frame]):
         self.height = height
         self.reconnect_max_s = reconnect_max_s
 
-    def _open(self) -> cv2.VideoCapture:
+    def _open(self) -> VideoReader:
         params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, _OPEN_TIMEOUT_MS,
                   cv2.CAP_PROP_READ_TIMEOUT_MSEC, _READ_TIMEOUT_MS]
-        if self.device.isdigit():
-            cap = cv2.VideoCapture(int(self.device), cv2.CAP_ANY, params)
-        else:
-            cap = cv2.VideoCapture(self.device, cv2.CAP_ANY, params)
+        cap = VideoReader(int(self.device) if self.device.isdigit() else self.device, params)
         if cap.isOpened():
             # Requests, not guarantees: a device (or a file) may ignore them.
             if self.width > 0:
@@ -127,15 +125,15 @@ class LiveCamera(ThreadedSource[Frame]):
             failed = False
             try:
                 while not self._stopping():
-                    ok, image = cap.read()
+                    image, jpeg = cap.read()
                     t = time.monotonic()  # the stamp: as close to the read as we can get
-                    if not ok or image is None:
+                    if image is None:
                         failed = True
                         break
                     backoff.reset()
                     self._mark_data(t)
                     self.counters["frames"] += 1
-                    if not self._emit(Frame(t, index, cast(Image, image))):
+                    if not self._emit(Frame(t, index, image, jpeg)):
                         return
                     index += 1
             finally:
@@ -198,22 +196,23 @@ class FileCamera(ThreadedSource[Frame]):
         if not self.csv.is_file():
             raise SourceError(f"{self.csv}: camera.csv not found (frames cannot be timed)")
 
-    def _images(self) -> Generator[Image | None, None, None]:
-        """Decoded frames in order; None for one that cannot be decoded."""
+    def _images(self) -> Generator[tuple[Image | None, bytes | None], None, None]:
+        """Decoded frames in order as ``(image, jpeg)``; image None for one that will not
+        decode."""
         if self.video.is_dir():
             for path in sorted(self.video.glob("*.png")):
-                yield cast(Image | None, cv2.imread(str(path), cv2.IMREAD_COLOR))
+                yield cast(Image | None, cv2.imread(str(path), cv2.IMREAD_COLOR)), None
             return
-        cap = cv2.VideoCapture(str(self.video))
+        cap = VideoReader(str(self.video))
         if not cap.isOpened():
             cap.release()
             raise SourceError(f"{self.video}: OpenCV cannot open the video")
         try:
             while True:
-                ok, image = cap.read()
-                if not ok:
+                image, jpeg = cap.read()
+                if image is None and jpeg is None:
                     return
-                yield cast(Image, image)
+                yield image, jpeg
         finally:
             cap.release()
 
@@ -228,7 +227,7 @@ class FileCamera(ThreadedSource[Frame]):
         images = self._images()
         try:
             for number, t_rec in rows:
-                image = next(images, None)
+                image, jpeg = next(images, (None, None))
                 if image is None:
                     # The video is shorter than the csv (or this frame will not decode).
                     self.counters["bad"] += 1
@@ -237,7 +236,7 @@ class FileCamera(ThreadedSource[Frame]):
                 if self._sleep_until(t):
                     return
                 self.counters["frames"] += 1
-                if not self._emit(Frame(t, number, image)):
+                if not self._emit(Frame(t, number, image, jpeg)):
                     return
         except SourceError as exc:
             self._set_status(str(exc))

@@ -16,6 +16,7 @@ import cv2
 
 from evls.divefiles import find_video, read_camera_csv, read_serial_log, read_sonar_bin
 from evls.samples import Chunk, Frame, Line, Sample
+from evls.video import VideoReader
 
 
 class DiveError(ValueError):
@@ -71,18 +72,21 @@ class DiveReader:
                     continue
                 yield Frame(t, k, img)
             return
-        cap = cv2.VideoCapture(str(self.video))
+        cap = VideoReader(str(self.video))
         if not cap.isOpened():
             self.problems.add(self.video.name, 1, "OpenCV cannot open the video")
             return
         try:
             for k, t in enumerate(self.frame_times):
-                ok, img = cap.read()
-                if not ok:
+                img, jpeg = cap.read()
+                if img is None and jpeg is None:
                     self.problems.add(self.video.name, len(self.frame_times) - k,
                                       f"video ends after {k} of {len(self.frame_times)} frames")
                     return
-                yield Frame(t, k, img)
+                if img is None:
+                    self.problems.add(self.video.name, 1, f"frame {k} does not decode")
+                    continue
+                yield Frame(t, k, img, jpeg)
         finally:
             cap.release()
 
