@@ -156,24 +156,60 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The whole system on a simulated tank (for now: simulate the demo dive, cached)."""
-    cache = Path(os.environ.get("EVLS_CACHE", Path.home() / ".cache" / "evls")) / "demo-naraha-1"
-    if (cache / "dive.toml").exists():
-        print(f"{cache}: demo dive already simulated (cached)")
-    else:
-        result = _run_simulation(cache, "naraha", 1, 60.0, 15.0, (1920, 1080))
-        print(_describe_simulation(result, "naraha"))
-    print("The live daemon (evls run) is not yet available: the demo stops at the simulated dive.")
-    print(f"Stand its devices up with:  evls emulate {cache}")
+    """The whole system on a simulated tank: simulate (cached), emulate, run the daemon."""
+    import asyncio
+
+    from evls.demo import DEMO_DURATION_S, DEMO_SCENARIO, DEMO_SEED, demo_dive, run_demo
+
+    def simulate(folder: Path) -> None:
+        print(f"simulating the demo dive into {folder} (once; about a minute) ...", flush=True)
+        result = _run_simulation(folder, DEMO_SCENARIO, DEMO_SEED, DEMO_DURATION_S, 15.0,
+                                 (1920, 1080))
+        print(_describe_simulation(result, DEMO_SCENARIO))
+
+    dive, cached = demo_dive(simulate)
+    if cached:
+        print(f"{dive}: demo dive (cached)")
+
+    def ready(state, endpoints) -> None:  # type: ignore[no-untyped-def]
+        print(f"serial: {endpoints.serial}   sonar: {endpoints.sonar}   camera: "
+              f"{endpoints.camera}", flush=True)
+        print(f"recording into {state.folder}", flush=True)
+
+    summary = asyncio.run(run_demo(dive, args.duration, ready))
+    print(_describe_run(summary))
+    print(f"replay it with: evls replay {summary['recording']} --calib {dive / 'calib'} "
+          f"--config {dive / 'config.toml'} --out OUT")
     return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """The live daemon (the config is checked first, so a bad file fails before anything)."""
-    from evls.config import load_config
+    """The live daemon (the config and calibration are checked first: a bad file fails before
+    anything starts)."""
+    import asyncio
 
-    load_config(args.config)
-    raise UsageError(f"'evls run' is not yet available in EVLS {__version__}")
+    from evls.app import Daemon
+    from evls.calibration import CalibrationError
+    from evls.config import load_config
+    from evls.sources.base import SourceError
+
+    cfg = load_config(args.config)
+    try:
+        daemon = Daemon(cfg)
+        summary = asyncio.run(daemon.run(duration_s=args.duration,
+                                         ready=lambda st: print(f"recording into {st.folder}",
+                                                                flush=True)))
+    except (CalibrationError, SourceError) as exc:
+        raise UsageError(str(exc)) from None
+    print(_describe_run(summary))
+    return 0
+
+
+def _describe_run(summary: dict) -> str:  # type: ignore[type-arg]
+    return (f"{summary['recording']}: {summary['frames']} frames, fixes {summary['fixes']}, "
+            f"predicted {summary['predicted']}, lost {summary['lost']}; serial ok "
+            f"{summary['serial_lines_ok']}, bad {summary['serial_lines_bad']}; sonar reads "
+            f"{summary['sonar_chunks']}")
 
 
 def cmd_calibrate_lens(args: argparse.Namespace) -> int:
@@ -230,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("run", help="the live daemon: sources, fusion, recording, viewer, "
                        "calibration page")
     s.add_argument("--config", required=True, help="configuration file (TOML)")
+    s.add_argument("--duration", type=_positive(float), help="stop after this many seconds")
     s.set_defaults(func=cmd_run)
 
     s = sub.add_parser("replay", help="process a dive folder headless")
