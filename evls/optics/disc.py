@@ -365,7 +365,9 @@ def _coverage(poly: FloatArray, x0: int, y0: int, shape: tuple[int, ...]) -> Flo
     # coordinate J, so a pixel-space x maps to (x − lo + ½)·S − ½.
     pts = np.round(((poly - lo + 0.5) * _SS - 0.5) * 256.0).astype(np.int32)
     cv2.fillPoly(canvas, [pts.reshape(-1, 1, 2)], 1, lineType=cv2.LINE_8, shift=8)
-    cov = canvas.reshape(bh, _SS, bw, _SS).mean(axis=(1, 3))
+    # Box-average the sub-pixels (INTER_AREA with an integer factor is exactly that, ~10× faster
+    # than a numpy mean over reshaped axes).
+    cov = cv2.resize(canvas.astype(np.float32), (bw, bh), interpolation=cv2.INTER_AREA)
     out[lo[1] - y0:hi[1] - y0, lo[0] - x0:hi[0] - x0] = cov
     return out
 

@@ -196,8 +196,9 @@ def simulate(
     save_markers(out / "calib" / "markers.toml", clicked,
                  "Operator clicks (within 3 px of the true centres), simulated by evls simulate.")
     save_markers(out / "truth" / "markers.toml", exact, "Exact projected marker centres.")
-    # The operator measured the surface pressure before the dive (to ~0.2 mbar, ~2 mm).
-    surface = round(serial_truth.surface_mbar + float(rng.normal(0.0, 0.2)), 2)
+    # The operator zeroed the sensor at the surface before the dive: the mean of ~5 s of
+    # readings (100 × σ 0.2 mbar → σ 0.02 mbar, 0.2 mm of water).
+    surface = round(serial_truth.surface_mbar + float(rng.normal(0.0, 0.02)), 2)
     cfg = Config(vehicle=vehicle, sonar=sonar_cfg,
                  water=WaterConfig(density_kg_m3=serial_truth.density_kg_m3,
                                    surface_mbar=surface))
