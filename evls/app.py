@@ -200,7 +200,8 @@ class Daemon:
                 for sig in (signal.SIGINT, signal.SIGTERM):
                     loop.remove_signal_handler(sig)
             self._release(final=True)
-            await asyncio.to_thread(worker.join)
+            while worker.is_alive():  # polled: to_thread would leave an executor thread
+                await asyncio.sleep(0.01)
             self.poses.close()
             self.recorder.close()
         summary = self.pipeline.summary()
