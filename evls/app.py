@@ -1,6 +1,6 @@
 """``evls run``: the live daemon — one process, one asyncio loop, one TaskGroup.
 
-Sources (camera, serial, sonar; live devices or dive files) → a short **reorder buffer** → the
+Sources (camera, serial, sonar; live devices or dive files) → a **reorder buffer** → the
 :class:`~evls.pipeline.Pipeline` (the very pipeline ``evls replay`` runs) → sinks: the recorder
 (every raw sample, as it arrives), ``poses.csv``, the viewer. Stamps are re-based so the
 recording's clock starts at 0 and rounded to the microsecond the files keep, and samples are fed
@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from evls import __version__
 from evls.calibration import load_calibration
 from evls.config import Config
@@ -37,11 +39,14 @@ from evls.samples import Chunk, Frame, Line, Sample
 from evls.sources.base import Source
 from evls.sources.factory import open_sources
 from evls.video import decode_jpeg, encode_jpeg
+from evls.vision.draw import draw_detections
 
 logger = logging.getLogger(__name__)
 
-REORDER_S = 0.03
-"""How long a sample waits for earlier-stamped samples of other streams (s)."""
+QUIET_S = 1.0
+"""A stream that has delivered nothing for this long (s) no longer holds the others back. Bit-for-
+bit replay holds unless a stream's delivery stalls longer than this (a starved reader thread):
+then the samples of that second may be fused in another order than their stamps give."""
 FLUSH_S = 0.5
 """The recorder flushes this often (s): a crash loses at most this much."""
 
@@ -59,6 +64,7 @@ class RunState:
     sources: dict[str, Source[Any]] = field(default_factory=dict)
     pipeline: Pipeline | None = None
     latency_ms: list[float] = field(default_factory=list)
+    viewer_url: str | None = None
 
 
 class Daemon:
@@ -74,7 +80,11 @@ class Daemon:
         self._t0: float | None = None
         self._wake = asyncio.Event()
         self._frame_arrival: dict[float, float] = {}
+        self._last_t = [-float("inf")] * 3  # newest stamp per stream (camera, serial, sonar)
+        self._last_wall = [-float("inf")] * 3  # when it arrived (monotonic)
         self._work: queue.SimpleQueue[tuple[Sample, float] | None] = queue.SimpleQueue()
+        self.viewer: Any = None
+        self._thumb: Any = None
 
     # ---------------------------------------------------------------- intake
     def _intake(self, s: Sample, t_arrival: float) -> None:
@@ -94,7 +104,10 @@ class Daemon:
         else:
             s = Chunk(t, s.data)
             self.recorder.chunk(s)
-        heapq.heappush(self._heap, (t, _KIND[type(s)], self._seq, s, t_arrival))
+        kind = _KIND[type(s)]
+        self._last_t[kind] = t
+        self._last_wall[kind] = t_arrival
+        heapq.heappush(self._heap, (t, kind, self._seq, s, t_arrival))
         self._seq += 1
         self._wake.set()
 
@@ -106,7 +119,13 @@ class Daemon:
     def _release(self, final: bool) -> None:
         """Hand the pipeline worker every queued sample old enough that nothing stamped earlier
         can still arrive (or everything, at the end)."""
-        horizon = (time.monotonic() - (self._t0 or 0.0)) - REORDER_S
+        # Each stream's samples arrive in stamp order, so once a stream has delivered a sample
+        # stamped t it will deliver nothing earlier: the smallest such t over the streams is the
+        # watermark. A quiet stream (unplugged, silent) is skipped after QUIET_S.
+        now = time.monotonic()
+        quiet = now - QUIET_S - (self._t0 or 0.0)
+        horizon = min(self._last_t[k] if now - self._last_wall[k] < QUIET_S else quiet
+                      for k in range(3))
         while self._heap and (final or self._heap[0][0] <= horizon):
             _, _, _, s, t_arrival = heapq.heappop(self._heap)
             self._work.put((s, t_arrival))
@@ -121,11 +140,16 @@ class Daemon:
             item = self._work.get()
             if item is None:
                 break
+            if item[0] == "command":
+                self._run_command(item[1], item[2])  # type: ignore[misc]
+                continue
             s, t_arrival = item
             if isinstance(s, Frame):
                 self._frame_arrival[s.t] = t_arrival
             for pose in self.pipeline.feed(s):
                 self._emit(pose)
+            if isinstance(s, Frame) and self.viewer is not None and s.index % 5 == 0:
+                self._thumb = draw_detections(s.image, self.pipeline.last_detections)
         for pose in self.pipeline.finish():
             self._emit(pose)
 
@@ -142,7 +166,7 @@ class Daemon:
             self.on_pose(pose)
 
     async def _consume(self) -> None:
-        period = REORDER_S / 2
+        period = 0.02
         last = time.monotonic()
         while True:
             with contextlib.suppress(TimeoutError):
@@ -157,6 +181,81 @@ class Daemon:
                 await asyncio.sleep(0)
                 continue
             self._release(final=False)
+
+    # ---------------------------------------------------------------- viewer
+    def _start_viewer(self, loop: asyncio.AbstractEventLoop) -> None:
+        from evls.viewer import Viewer
+
+        cfg = self.cfg
+        self.viewer = Viewer(cfg.viewer, tank_radius_m=cfg.tank.radius_m,
+                             tank_depth_m=cfg.tank.depth_m, loop=loop,
+                             threshold=cfg.map.threshold)
+        self.state.viewer_url = self.viewer.url
+        viewer = self.viewer
+        self.pipeline.mapper.on_points = lambda xyz, i: loop.call_soon_threadsafe(
+            viewer.add_points, xyz, i)
+        self.on_pose = lambda pose: loop.call_soon_threadsafe(viewer.update_pose, pose)
+        viewer.on_control("pause_map", lambda on: self._command("pause", on))
+        viewer.on_control("clear_map", lambda: self._command("clear", None))
+        viewer.on_control("export_ply", lambda: self._command("export", None))
+
+    def _command(self, what: str, arg: Any) -> None:
+        """A viewer control: carried out by the pipeline thread between two samples (the map is
+        only ever touched from there)."""
+        self._work.put(("command", what, arg))  # type: ignore[arg-type]
+
+    def _run_command(self, what: str, arg: Any) -> None:
+        mapper = self.pipeline.mapper
+        if what == "pause":
+            mapper.paused = bool(arg)
+        elif what == "clear":
+            mapper.clear()
+            if self.viewer is not None:
+                self.loop.call_soon_threadsafe(self.viewer.clear_points)
+        elif what == "export":
+            assert self.state.folder is not None
+            n = mapper.write_ply(self.state.folder / "cloud.ply")
+            logger.info("exported %d points to %s", n, self.state.folder / "cloud.ply")
+
+    def _panel(self) -> dict[str, str]:
+        p, st = self.pipeline, self.state
+        pose = st.last_pose
+        c = p.counters
+        lat = sorted(st.latency_ms[-300:])
+        src = st.sources
+        out = {
+            "fix": "calibrating" if p.fusion is None else (pose.status if pose else "–"),
+            "frames": str(c.frames),
+            "latency (ms)": f"{lat[len(lat) // 2]:.0f} / p99 {lat[int(len(lat) * .99)]:.0f}"
+            if lat else "–",
+            "serial ok / bad": f"{c.serial_ok} / {c.serial_bad}",
+            "sonar ok / bad / reconnects": f"{p.mapper.parser.packets_ok} / "
+            f"{p.mapper.parser.bad_packets} / {src['sonar'].counters.get('reconnects', 0)}",
+            "map points": str(p.mapper.map.n_voxels),
+        }
+        if pose is not None and pose.status != "lost":
+            out["depth (m)"] = f"{-pose.z:.3f}"
+            out["yaw (deg)"] = f"{np.degrees(pose.yaw):.1f}"
+        for name, s in src.items():
+            out[f"{name}"] = s.status
+        return out
+
+    async def _viewer_ticker(self) -> None:
+        assert self.viewer is not None
+        shown_markers = False
+        while True:
+            await asyncio.sleep(0.1)
+            p = self.pipeline
+            if not shown_markers and p.fit is not None:
+                self.viewer.set_markers([m for m in p.refined_markers if m.pixel is not None])
+                self.viewer.set_camera(p.fit.camera)
+                shown_markers = True
+            self.viewer.set_status(self._panel())
+            thumb = self._thumb
+            if thumb is not None:
+                self._thumb = None
+                self.viewer.set_thumbnail(thumb)
+            self.viewer.tick()
 
     async def _flusher(self) -> None:
         while True:
@@ -182,12 +281,17 @@ class Daemon:
         self.state.pipeline = self.pipeline
         camera, serial, sonar = open_sources(cfg)
         self.state.sources = {"camera": camera, "serial": serial, "sonar": sonar}
+        self.loop = loop
+        if cfg.viewer.enabled:
+            self._start_viewer(loop)
         worker = threading.Thread(target=self._worker, name="evls-pipeline", daemon=True)
         worker.start()
         try:
             async with camera, serial, sonar, asyncio.TaskGroup() as tg:
                 workers = [tg.create_task(self._pump(s)) for s in (camera, serial, sonar)]
                 workers += [tg.create_task(self._consume()), tg.create_task(self._flusher())]
+                if self.viewer is not None:
+                    workers.append(tg.create_task(self._viewer_ticker()))
                 if ready is not None:
                     ready(self.state)
                 waiter = asyncio.ensure_future(stop.wait())
@@ -204,7 +308,11 @@ class Daemon:
                 await asyncio.sleep(0.01)
             self.poses.close()
             self.recorder.close()
+            if self.viewer is not None:
+                await self.viewer.aclose()
+        products = self.pipeline.write_outputs(folder)
         summary = self.pipeline.summary()
+        summary["outputs"] = products
         summary["recording"] = str(folder)
         summary["sources"] = {k: {"status": s.status, **s.counters}
                               for k, s in self.state.sources.items()}

@@ -130,6 +130,43 @@ class PoseConfig(_Section):
     method: Literal["refractive", "cube"] = "refractive"
 
 
+class TankConfig(_Section):
+    """``[tank]``: the tank's shape in ``map`` (bounds the map; drawn in the viewer)."""
+
+    radius_m: Annotated[float, Field(gt=0, le=50)] = 2.5
+    depth_m: Annotated[float, Field(gt=0, le=50)] = 5.0
+    center_xy: tuple[float, float] = (0.0, 0.0)
+
+
+class MapConfig(_Section):
+    """``[map]``: sonar beams into the voxel map."""
+
+    voxel_m: Annotated[float, Field(ge=0.002, le=0.5)] = 0.02
+    placement: Literal["beam_time", "latest"] = "beam_time"
+    threshold: Annotated[float, Field(ge=0, le=255)] = 60.0
+    threshold_rel: Annotated[float, Field(ge=0, le=1)] = 0.0
+    min_range_m: Annotated[float, Field(ge=0, le=6)] = 0.15
+    max_range_m: Annotated[float, Field(ge=0, le=6)] = 0.0
+    returns: Literal["first", "all"] = "first"
+    surface_mask_m: float = 0.05
+    place_predicted: bool = True
+    max_voxels: Annotated[int, Field(ge=1000, le=100_000_000)] = 4_000_000
+    speckle_keep_hits: Annotated[int, Field(ge=1)] = 3
+    speckle_min_neighbours: Annotated[int, Field(ge=0)] = 1
+    speckle_radius_m: Annotated[float, Field(gt=0, le=1)] = 0.1
+
+
+class DebrisConfig(_Section):
+    """``[debris]``: finding objects on the floor in the map."""
+
+    cell_m: Annotated[float, Field(ge=0.005, le=0.5)] = 0.02
+    min_height_m: Annotated[float, Field(gt=0, le=2)] = 0.04
+    max_height_m: Annotated[float, Field(gt=0, le=10)] = 1.5
+    wall_margin_m: Annotated[float, Field(ge=0, le=2)] = 0.15
+    join_m: Annotated[float, Field(ge=0, le=2)] = 0.3
+    min_points: Annotated[int, Field(ge=1)] = 5
+
+
 class CalibrationConfig(_Section):
     """``[calibration]``: the folder holding ``lens.toml`` and ``markers.toml``, and how the
     marker centres are refined at start."""
@@ -142,6 +179,7 @@ class CalibrationConfig(_Section):
 class ViewerConfig(_Section):
     """``[viewer]``: the viser 3D viewer."""
 
+    enabled: bool = True
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 8080
 
@@ -170,6 +208,9 @@ class Config(_Section):
     vehicle: VehicleConfig = VehicleConfig()
     water: WaterConfig = WaterConfig()
     pose: PoseConfig = PoseConfig()
+    tank: TankConfig = TankConfig()
+    map: MapConfig = MapConfig()
+    debris: DebrisConfig = DebrisConfig()
     calibration: CalibrationConfig = CalibrationConfig()
     viewer: ViewerConfig = ViewerConfig()
     web: WebConfig = WebConfig()

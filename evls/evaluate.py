@@ -131,7 +131,11 @@ def evaluate(out: Path, dive: Path) -> dict[str, Any]:
         raise EvaluateError(f"{dive}: no truth/ folder (only simulated dives can be scored)")
     if not (out / "poses.csv").exists():
         raise EvaluateError(f"{out / 'poses.csv'}: not found (run evls replay first)")
-    result = {"dive": str(dive), "poses": evaluate_poses(out, dive)}
+    result: dict[str, Any] = {"dive": str(dive), "poses": evaluate_poses(out, dive)}
+    if (out / "cloud.ply").exists():
+        from evls.evaluate_cloud import evaluate_cloud
+
+        result["cloud"] = evaluate_cloud(out / "cloud.ply", dive)
     summary = out / "summary.json"
     if summary.exists():
         result["method"] = json.loads(summary.read_text()).get("settings", {}).get(
@@ -165,4 +169,8 @@ def format_report(result: dict[str, Any]) -> str:
         f"  frames with error > 100 mm: {p['frames_over_100mm']}",
         f"  yaw error: mean {p['yaw_deg']['mean']}°, p95 {p['yaw_deg']['p95']}°",
     ]
+    if "cloud" in result:
+        from evls.evaluate_cloud import format_cloud_report
+
+        lines.append(format_cloud_report(result["cloud"]))
     return "\n".join(lines)

@@ -17,6 +17,7 @@ import logging
 import math
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -25,13 +26,18 @@ from evls.calibration import Calibration
 from evls.config import Config
 from evls.fusion import Fusion, FusionSettings, Pose
 from evls.geometry import rpy_to_matrix
+from evls.mapping.beams import SonarMount
+from evls.mapping.debris import DebrisSettings
+from evls.mapping.mapper import MapSettings, SonarMapper
 from evls.optics.camera import RefractiveCamera
 from evls.optics.camera_fit import CameraFit
 from evls.optics.cube import CubeLocalizer
 from evls.optics.disc import MarkerAverager
 from evls.optics.led_pose import solve_pose, solve_position_one_led
+from evls.optics.markers import MarkerSpec
 from evls.samples import Chunk, Frame, Line, Sample
-from evls.vision.leds import ExpectedLeds, LedTracker
+from evls.vision.leds import Detections, ExpectedLeds, LedTracker
+from evls.wire.imagenex import ProtocolOptions
 from evls.wire.nmea import AttitudeSentence, DepthSentence, NmeaError, parse_line
 
 logger = logging.getLogger(__name__)
@@ -114,6 +120,8 @@ class Pipeline:
         self.calib = calib
         self.counters = PipelineCounters()
         self.tracker = LedTracker(expect=self._expect)
+        self.last_detections: Detections | None = None
+        self.refined_markers: list[MarkerSpec] = []
         self.fit: CameraFit | None = None
         self.fusion: Fusion | None = None
         self._pending: deque[_Pending] = deque()
@@ -122,6 +130,14 @@ class Pipeline:
         self._latest_t = -math.inf
         self._pre_fusion: list[Line] = []
         self._averager = MarkerAverager(calib.markers, calib.lens, cfg.water.refractive_index)
+        self.mapper = SonarMapper(
+            MapSettings.from_mapping({**cfg.map.model_dump(),
+                                      "tank_radius_m": cfg.tank.radius_m,
+                                      "tank_depth_m": cfg.tank.depth_m,
+                                      "tank_center_xy": cfg.tank.center_xy}),
+            SonarMount(cfg.sonar.mount_xyz, cfg.sonar.mount_rpy_deg),
+            ProtocolOptions(cfg.sonar.status_layout, cfg.sonar.profile_unit_m),
+        )
 
     # ---------------------------------------------------------------- set-up
     def _calibrate(self, frame: Frame | None) -> None:
@@ -170,6 +186,7 @@ class Pipeline:
                 self._on_line(sample)
         elif isinstance(sample, Chunk):
             self.counters.sonar_chunks += 1
+            self.mapper.feed(sample.t, sample.data)
         return self._drain(final=False)
 
     def finish(self) -> list[Pose]:
@@ -211,6 +228,7 @@ class Pipeline:
         if self.fusion is None:
             self._calibrate(frame)
         det = self.tracker.detect(frame.t, frame.image)
+        self.last_detections = det
         self._pending.append(_Pending(
             frame.t,
             None if det.red is None else det.red.px,
@@ -253,7 +271,17 @@ class Pipeline:
             pose = fusion.pose_at(p.t)
             self.counters.status[pose.status] += 1
             out.append(pose)
+            # Beams up to this frame now have fixes on both sides of them (or are past help).
+            self.mapper.add_frame_pose(pose)
+            self.mapper.place(fusion.pose_at, until=pose.t)
+        if final and fusion is not None:
+            self.mapper.place(fusion.pose_at)
         return out
+
+    def write_outputs(self, out: Path) -> dict[str, Any]:
+        """The end-of-run products beside poses.csv: cloud.ply, debris.json, debris.png."""
+        d = self.cfg.debris
+        return self.mapper.write_outputs(out, DebrisSettings.from_mapping(d.model_dump()))
 
     # ---------------------------------------------------------------- reporting
     def summary(self) -> dict[str, Any]:
@@ -271,6 +299,11 @@ class Pipeline:
             "attitude_lines": c.attitude_lines,
             "sonar_chunks": c.sonar_chunks,
         }
+        m = self.mapper.summary()
+        out["sonar_packets_ok"] = m["sonar_packets_ok"]
+        out["sonar_packets_bad"] = m["sonar_packets_bad"]
+        out["points"] = m["map"]["voxels"]
+        out["sonar_map"] = m
         if self.fusion is not None:
             f = self.fusion.counters
             out["fusion"] = {

@@ -62,8 +62,10 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
             writer.write(pose)
     finally:
         writer.close()
+    products = pipeline.write_outputs(out)
     wall = time.perf_counter() - t_wall0
     summary = pipeline.summary()
+    summary["outputs"] = products
     summary["dive"] = str(dive)
     summary["problems"] = reader.problems.notes
     summary["timings"] = {"wall_s": round(wall, 3),

@@ -33,6 +33,7 @@ def _config(dive: Path, ep: Endpoints, rec: Path) -> Config:
     data = demo_config(dive, ep).model_dump()
     data["record"]["dir"] = str(rec)
     data["calibration"].update({"refine_frames": 6, "refine_every": 2})
+    data["viewer"]["port"] = 0
     return Config.model_validate(data)
 
 

@@ -1,0 +1,316 @@
+"""The bounded voxel map: hit count, mean position and mean intensity per voxel.
+
+The map covers the tank (a vertical cylinder, ``map`` frame) and nothing else: a point outside
+the cylinder's radius or its ``[floor, surface]`` height band (each widened by ``margin_m``) is
+counted and dropped, so no stray echo — a multipath ghost beyond the surface, a point placed with
+a wrong pose — can grow the map. Inside, voxels are stored sparsely (only the occupied ones: a
+sorted array of linear voxel indices and per-voxel sums), with a hard cap on their number; the
+memory is therefore bounded by ``min(max_voxels, voxels in the tank)``, about
+:data:`BYTES_PER_VOXEL` bytes each.
+
+Points are staged and merged into the sorted arrays in batches (``np.unique`` + ``np.bincount``),
+so insertion costs O(1) amortised per point with no Python loop. A voxel's exported point is the
+mean of its hits, not its centre, which keeps the sub-voxel accuracy of the sonar's ranges.
+
+**Speckle.** On export, a voxel with fewer than ``keep_hits`` hits is kept only if at least
+``min_neighbours`` other occupied voxels lie within ``speckle_radius_m`` of it (mean points):
+the scan draws surfaces as lines of points a few cm apart, a spurious echo in mid-water is alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+__all__ = ["BYTES_PER_VOXEL", "SpeckleSettings", "TankBounds", "VoxelCloud", "VoxelMap"]
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Memory per stored voxel: int64 key, uint32 hits, 3 float32 offset sums, float32 intensity sum.
+BYTES_PER_VOXEL: Final = 8 + 4 + 12 + 4
+
+
+@dataclass(frozen=True)
+class TankBounds:
+    """The region the map covers: a vertical cylinder in ``map``.
+
+    Attributes:
+        radius_m: Tank radius, m.
+        depth_m: Floor at ``z = −depth_m``, m (the surface is z = 0).
+        center_xy: Tank axis in ``map``, m.
+        margin_m: Tolerance outside the walls, floor and surface, m.
+    """
+
+    radius_m: float = 2.5
+    depth_m: float = 5.0
+    center_xy: tuple[float, float] = (0.0, 0.0)
+    margin_m: float = 0.05
+
+    def inside(self, xyz: FloatArray) -> npt.NDArray[np.bool_]:
+        """Which points (N, 3) lie in the cylinder widened by the margin."""
+        dx = xyz[:, 0] - self.center_xy[0]
+        dy = xyz[:, 1] - self.center_xy[1]
+        r = self.radius_m + self.margin_m
+        z = xyz[:, 2]
+        # NaN compares False, so a NaN point is outside.
+        return (dx * dx + dy * dy <= r * r) & (z >= -self.depth_m - self.margin_m) & (
+            z <= self.margin_m)
+
+
+@dataclass(frozen=True)
+class SpeckleSettings:
+    """Which voxels count as isolated speckle on export.
+
+    Attributes:
+        keep_hits: A voxel with at least this many hits is always kept.
+        min_neighbours: Otherwise, at least this many other occupied voxels must lie within
+            ``radius_m`` (0 disables the filter).
+        radius_m: Neighbourhood radius, m (between the mean points).
+    """
+
+    keep_hits: int = 3
+    min_neighbours: int = 1
+    radius_m: float = 0.1
+
+
+@dataclass(frozen=True)
+class VoxelCloud:
+    """The exported map: one point per kept voxel.
+
+    Attributes:
+        xyz: (N, 3) mean of the voxel's hits, ``map``, m.
+        intensity: (N,) mean echo strength of those hits, 0–1.
+        hits: (N,) number of hits.
+    """
+
+    xyz: FloatArray
+    intensity: FloatArray
+    hits: npt.NDArray[np.uint32]
+
+    def __len__(self) -> int:
+        return int(self.hits.size)
+
+
+class VoxelMap:
+    """A sparse voxel grid over the tank, with a hard cap on the number of voxels.
+
+    Attributes:
+        voxel_m: Voxel edge, m.
+        bounds: The covered region.
+        max_voxels: Hard cap (new voxels beyond it are dropped; existing ones keep counting).
+        points_in: Points offered to :meth:`insert`.
+        points_outside: Of those, dropped for lying outside the bounds (or NaN).
+        points_capped: Dropped because they would have needed a voxel beyond the cap.
+    """
+
+    def __init__(self, voxel_m: float = 0.02, bounds: TankBounds | None = None,
+                 max_voxels: int = 4_000_000, stage_points: int = 65536) -> None:
+        """Create an empty map.
+
+        Args:
+            voxel_m: Voxel edge, m.
+            bounds: The covered region (default: the 5 m tank on the map axis).
+            max_voxels: Hard cap on stored voxels (also capped at the number of voxels in the
+                bounding box of the bounds).
+            stage_points: Points buffered before they are merged into the sorted arrays.
+        """
+        if not voxel_m > 0:
+            raise ValueError(f"voxel_m must be positive, got {voxel_m}")
+        self.voxel_m = float(voxel_m)
+        self.bounds = bounds or TankBounds()
+        b = self.bounds
+        half = b.radius_m + b.margin_m
+        self._lo = np.array([b.center_xy[0] - half, b.center_xy[1] - half,
+                             -b.depth_m - b.margin_m])
+        hi = np.array([b.center_xy[0] + half, b.center_xy[1] + half, b.margin_m])
+        self._dims = np.maximum(np.ceil((hi - self._lo) / self.voxel_m).astype(np.int64), 1)
+        self.max_voxels = int(min(max_voxels, int(np.prod(self._dims))))
+        self._stage_cap = max(1, int(stage_points))
+        self.points_in = 0
+        self.points_outside = 0
+        self.points_capped = 0
+        self._keys = np.zeros(0, np.int64)
+        self._hits = np.zeros(0, np.uint32)
+        self._off = np.zeros((0, 3), np.float32)  # sum of (point − voxel corner), m
+        self._isum = np.zeros(0, np.float32)
+        self._stage: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.float32],
+                                npt.NDArray[np.float32]]] = []
+        self._staged = 0
+
+    # ------------------------------------------------------------------ insertion
+    def insert(self, xyz: npt.ArrayLike, intensity: npt.ArrayLike) -> int:
+        """Add points to the map.
+
+        Args:
+            xyz: (N, 3) points, ``map``, m.
+            intensity: (N,) echo strength of each, 0–1 (or a scalar).
+
+        Returns:
+            How many were inside the bounds (staged for merging).
+        """
+        p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        n = len(p)
+        self.points_in += n
+        if n == 0:
+            return 0
+        inten = np.broadcast_to(np.asarray(intensity, dtype=np.float32), (n,))
+        ok = self.bounds.inside(p)
+        self.points_outside += int(n - ok.sum())
+        p, inten = p[ok], inten[ok]
+        if len(p) == 0:
+            return 0
+        rel = (p - self._lo) / self.voxel_m
+        idx = np.clip(np.floor(rel).astype(np.int64), 0, self._dims - 1)
+        keys = (idx[:, 0] * self._dims[1] + idx[:, 1]) * self._dims[2] + idx[:, 2]
+        off = ((rel - idx) * self.voxel_m).astype(np.float32)
+        self._stage.append((keys, off, np.ascontiguousarray(inten, dtype=np.float32)))
+        self._staged += len(keys)
+        if self._staged >= self._stage_cap:
+            self.flush()
+        return len(keys)
+
+    def flush(self) -> None:
+        """Merge the staged points into the voxel arrays."""
+        if not self._stage:
+            return
+        keys = np.concatenate([s[0] for s in self._stage])
+        off = np.concatenate([s[1] for s in self._stage])
+        inten = np.concatenate([s[2] for s in self._stage])
+        self._stage.clear()
+        self._staged = 0
+        uk, inv = np.unique(keys, return_inverse=True)
+        m = len(uk)
+        hits = np.bincount(inv, minlength=m).astype(np.uint32)
+        osum = np.stack([np.bincount(inv, weights=off[:, j], minlength=m) for j in range(3)],
+                        axis=1).astype(np.float32)
+        isum = np.bincount(inv, weights=inten, minlength=m).astype(np.float32)
+
+        pos = np.searchsorted(self._keys, uk)
+        found = np.zeros(m, bool)
+        inb = pos < len(self._keys)
+        found[inb] = self._keys[pos[inb]] == uk[inb]
+        # Existing voxels: the keys are unique, so plain fancy-indexed adds are exact.
+        ex = pos[found]
+        self._hits[ex] += hits[found]
+        self._off[ex] += osum[found]
+        self._isum[ex] += isum[found]
+
+        new = ~found
+        room = self.max_voxels - len(self._keys)
+        n_new = int(new.sum())
+        if n_new > room:
+            # Beyond the cap: keep the new voxels with the most hits, drop the rest.
+            cand = np.flatnonzero(new)
+            order = np.argsort(-hits[cand].astype(np.int64), kind="stable")
+            drop = cand[order[max(room, 0):]]
+            self.points_capped += int(hits[drop].sum())
+            new[drop] = False
+        if new.any():
+            at = pos[new]
+            self._keys = np.insert(self._keys, at, uk[new])
+            self._hits = np.insert(self._hits, at, hits[new])
+            self._off = np.insert(self._off, at, osum[new], axis=0)
+            self._isum = np.insert(self._isum, at, isum[new])
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def n_voxels(self) -> int:
+        """Occupied voxels (after merging what is staged)."""
+        self.flush()
+        return int(self._keys.size)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the voxel arrays and the staging buffer, bytes."""
+        staged = sum(s[0].nbytes + s[1].nbytes + s[2].nbytes for s in self._stage)
+        return int(self._keys.nbytes + self._hits.nbytes + self._off.nbytes
+                   + self._isum.nbytes + staged)
+
+    def voxel_centres(self) -> FloatArray:
+        """(V, 3) centres of the occupied voxels, ``map``, m (sorted by key)."""
+        self.flush()
+        return self._corners() + 0.5 * self.voxel_m
+
+    def _corners(self) -> FloatArray:
+        k = self._keys
+        nz, ny = self._dims[2], self._dims[1]
+        iz = k % nz
+        iy = (k // nz) % ny
+        ix = k // (nz * ny)
+        return self._lo + np.stack([ix, iy, iz], axis=1) * self.voxel_m
+
+    def export(self, speckle: SpeckleSettings | None = None) -> VoxelCloud:
+        """The map as points: mean of each voxel's hits, mean intensity, hit count.
+
+        Args:
+            speckle: Speckle filter (default :class:`SpeckleSettings`); ``None`` fields or
+                ``min_neighbours = 0`` export every voxel.
+
+        Returns:
+            The kept voxels, in key order.
+        """
+        self.flush()
+        s = speckle or SpeckleSettings()
+        hits = self._hits.copy()
+        if hits.size == 0:
+            return VoxelCloud(np.zeros((0, 3)), np.zeros(0), hits)
+        xyz = self._corners() + self._off.astype(np.float64) / hits[:, None]
+        inten = self._isum.astype(np.float64) / hits
+        keep = self.not_speckle(xyz, hits, s)
+        return VoxelCloud(xyz[keep], inten[keep], hits[keep])
+
+    @staticmethod
+    def not_speckle(xyz: FloatArray, hits: npt.NDArray[np.uint32],
+                    s: SpeckleSettings) -> npt.NDArray[np.bool_]:
+        """Which voxels survive the speckle filter.
+
+        Args:
+            xyz: (V, 3) voxel points, m.
+            hits: (V,) hit counts.
+            s: The filter.
+
+        Returns:
+            (V,) bool.
+        """
+        keep = np.ones(len(hits), bool)
+        if s.min_neighbours <= 0 or len(hits) == 0:
+            return keep
+        weak = hits < s.keep_hits
+        if not weak.any():
+            return keep
+        if len(hits) <= s.min_neighbours:
+            keep[weak] = False
+            return keep
+        tree = cKDTree(xyz)
+        # The k-th nearest (k = min_neighbours + 1, the voxel itself being the first) within the
+        # radius: a bounded query, cheap however dense the surface.
+        k = s.min_neighbours + 1
+        dist, _ = tree.query(xyz[weak], k=k, distance_upper_bound=s.radius_m)
+        dist = np.asarray(dist).reshape(-1, k)
+        keep[weak] = np.isfinite(dist[:, -1])
+        return keep
+
+    def stats(self) -> dict[str, int | float]:
+        """Counters for ``summary.json``."""
+        return {
+            "voxels": self.n_voxels,
+            "voxel_m": self.voxel_m,
+            "max_voxels": self.max_voxels,
+            "points_in": self.points_in,
+            "points_outside": self.points_outside,
+            "points_capped": self.points_capped,
+            "map_bytes": self.nbytes,
+            "map_mb": round(self.nbytes / 2**20, 3),
+        }
+
+
+def voxels_in_tank(voxel_m: float, bounds: TankBounds) -> int:
+    """Voxels of edge ``voxel_m`` in the widened tank cylinder (an upper bound of the map)."""
+    r = bounds.radius_m + bounds.margin_m
+    h = bounds.depth_m + 2 * bounds.margin_m
+    return math.ceil(math.pi * r * r * h / voxel_m**3)
