@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -44,7 +45,7 @@ def test_folder_follows_the_contract(clean_dive: Path) -> None:
     frames = read_camera_csv(d / "camera.csv")
     assert frames.bad == 0 and len(frames.rows) == 45
     times = [t for _, t in frames.rows]
-    assert all(b > a for a, b in zip(times, times[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(times))
     cap = cv2.VideoCapture(str(d / "camera.avi"))
     n = 0
     while cap.read()[0]:
