@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import signal
+import sys
 import time
 import tty
 from collections.abc import Callable
@@ -281,7 +282,8 @@ def run_emulator(dive: Path, sonar_host: str = "127.0.0.1", sonar_port: int = 40
     try:
         stats = asyncio.run(main())
     except OSError as exc:
-        print(f"evls emulate: error: cannot listen on {sonar_host}:{sonar_port} ({exc.strerror})")
+        sys.stderr.write(f"evls emulate: error: cannot listen on {sonar_host}:{sonar_port} "
+                         f"({exc.strerror})\n")
         return 2
     print(json.dumps({"stats": asdict(stats)}), flush=True)
     return 0
