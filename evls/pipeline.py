@@ -159,8 +159,10 @@ class Pipeline:
         self.fit = fit
         self.refined_markers = refined
         if cfg.pose.method == "cube":
+            # The paper's method needs all eight: a marker left out of the refractive fit
+            # keeps its best single centre here.
             loc: Any = CubeAdapter(
-                CubeLocalizer(self.calib.lens, [m for m in refined if m.pixel is not None],
+                CubeLocalizer(self.calib.lens, self._averager.best(),
                               self.calib.marker_depth_m), cfg)
         else:
             loc = RefractiveLocalizer(fit.camera, cfg)

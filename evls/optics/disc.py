@@ -540,9 +540,11 @@ class MarkerAverager:
     One frame is not enough where the surface moves: ripple shifts the lower discs' images by
     up to a pixel from frame to frame, and a specular glint can sit on a disc for seconds (at
     Naraha one covered P4' and moved its refined centre by 7 px). So each marker is refined on
-    many frames with the current camera's bias model, frames where it is touched by saturated
-    glare or where its blob's area disagrees with the predicted disc are dropped, and the
-    median of the rest is its centre.
+    many frames with the current camera's bias model; frames where saturated glare touches the
+    disc, or where its blob's area strays from that marker's usual area (a glint merged with it
+    or hiding part of it), are dropped, and the median of the rest is its centre. (The usual area
+    is the median over frames, not the predicted disc: a lower disc partly hidden behind the one
+    above it always shows less than its full area.)
 
     Args:
         markers: markers with clicked (or previously refined) pixels.
@@ -550,17 +552,21 @@ class MarkerAverager:
         n: refractive index of the water.
         diameter_m: disc diameter, m.
         glare_dn: a pixel whose three channels all exceed this is glare.
+        area_tol: a frame's area may differ from the marker's median area by this fraction.
     """
 
     def __init__(self, markers: Sequence[MarkerSpec], lens: Lens, n: float = N_WATER, *,
-                 diameter_m: float = 0.3, glare_dn: float = 235.0) -> None:
+                 diameter_m: float = 0.3, glare_dn: float = 235.0,
+                 area_tol: float = 0.08) -> None:
         self.lens = lens
         self.n = n
         self.diameter_m = diameter_m
         self.glare_dn = glare_dn
+        self.area_tol = area_tol
         self.markers = [m for m in markers if m.pixel is not None]
-        self.samples: dict[str, list[tuple[float, float]]] = {m.name: [] for m in self.markers}
-        self.rejected: dict[str, int] = {m.name: 0 for m in self.markers}
+        # Per marker: (centre u, v, area px², touched by glare) for every frame it was found.
+        self.samples: dict[str, list[tuple[float, float, float, bool]]] = {
+            m.name: [] for m in self.markers}
         self.fit: CameraFit | None = None
         self.frames = 0
 
@@ -576,19 +582,42 @@ class MarkerAverager:
         for m in self.markers:
             assert m.pixel is not None
             d = refine_disc(image_bgr, m.pixel, camera, m.world, self.diameter_m, others=others)
-            if d is None or not self._clean(image_bgr, d):
-                self.rejected[m.name] += 1
-                continue
-            self.samples[m.name].append(d.center_px)
+            if d is not None:
+                self.samples[m.name].append(
+                    (d.center_px[0], d.center_px[1], d.area_px, self._glare(image_bgr, d)))
 
-    def _clean(self, image: npt.NDArray[np.generic], d: DiscFit) -> bool:
-        if d.predicted_area_px is None or not 0.85 <= d.area_px / d.predicted_area_px <= 1.15:
-            return False
-        r = int(math.sqrt(d.predicted_area_px / math.pi) * 1.3) + 3
+    def _glare(self, image: npt.NDArray[np.generic], d: DiscFit) -> bool:
+        area = d.predicted_area_px or d.area_px
+        r = int(math.sqrt(area / math.pi) * 1.3) + 3
         u, v = (round(c) for c in d.centroid_px)
         h, w = image.shape[:2]
         win = np.asarray(image[max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)])
-        return not bool(np.any(win.min(axis=2) > self.glare_dn))
+        return bool(np.any(win.min(axis=2) > self.glare_dn))
+
+    def clean_samples(self, name: str) -> npt.NDArray[np.float64]:
+        """(K, 2) the centres of marker ``name`` from the frames that passed, px."""
+        rows = self.samples[name]
+        if not rows:
+            return np.zeros((0, 2))
+        a = np.asarray(rows, dtype=np.float64)
+        ok = a[:, 3] == 0
+        if ok.any():
+            med = float(np.median(a[ok, 2]))
+            ok &= np.abs(a[:, 2] / med - 1.0) <= self.area_tol
+        return a[ok, :2]
+
+    def best(self) -> list[MarkerSpec]:
+        """Every marker with its best centre: the median of its clean frames, else its first
+        frame's refined centre (for methods that need all eight, like the cube baseline)."""
+        out = []
+        for m in self.markers:
+            pts = self.clean_samples(m.name)
+            if len(pts):
+                med = np.median(pts, axis=0)
+                out.append(MarkerSpec(m.name, m.world, (float(med[0]), float(med[1]))))
+            else:
+                out.append(m)
+        return out
 
     def result(self, min_samples: int = 3) -> tuple[list[MarkerSpec], CameraFit]:
         """Median centres and the camera fitted to them.
@@ -596,20 +625,20 @@ class MarkerAverager:
         A marker with fewer than ``min_samples`` clean frames (glare sat on it the whole time)
         is left out of the fit — seven good markers beat eight with one wrong by pixels — and
         returned without a pixel; if that would leave fewer than six, every marker keeps its
-        best single-frame centre instead.
+        best centre instead.
         """
         if self.fit is None:
             raise ValueError("no frame added")
+        best = self.best()
         out: list[MarkerSpec] = []
-        for m in self.markers:
-            pts = self.samples[m.name]
-            if len(pts) >= min_samples:
-                med = np.median(np.asarray(pts), axis=0)
-                out.append(MarkerSpec(m.name, m.world, (float(med[0]), float(med[1]))))
+        for m, b in zip(self.markers, best, strict=True):
+            n_clean = len(self.clean_samples(m.name))
+            if n_clean >= min_samples:
+                out.append(b)
             else:
                 logger.warning("marker %s: only %d clean frames of %d; left out of the fit",
-                               m.name, len(pts), self.frames)
+                               m.name, n_clean, self.frames)
                 out.append(MarkerSpec(m.name, m.world, None))
         if sum(m.pixel is not None for m in out) < 6:
-            out = list(self.markers)
+            out = best
         return out, fit_camera(self.lens, out, self.n, initial=self.fit.camera)
