@@ -186,24 +186,29 @@ def main(argv: list[str] | None = None) -> int:
         for f in frames:
             writer.write(f)
         writer.release()
-        replay = {}
-        for label, track in (("decode", False), ("decode+track", True)):
-            best = math.inf
-            for _ in range(3):  # best of three: the shared machine's noise, not the code
-                cap = cv2.VideoCapture(str(args.avi))
-                rt = LedTracker()
-                n, found = 0, 0
-                t_start = time.perf_counter()
-                while True:
-                    ok, img = cap.read()
-                    if not ok:
-                        break
-                    if track:
-                        found += rt.detect(times[n], np.asarray(img, dtype=np.uint8)).both
-                    n += 1
-                best = min(best, time.perf_counter() - t_start)
-                cap.release()
-            replay[label] = (best, n, found)
+        # Decode and track interleaved, frame by frame, timed separately in the same pass:
+        # the shared machine's load then hits both alike (separate passes would compare two
+        # different moments), and tracking pays for the cache the decoder has just flushed,
+        # as it will in a live replay. Best of three passes.
+        replay = None
+        for _ in range(3):
+            cap = cv2.VideoCapture(str(args.avi))
+            rt = LedTracker()
+            dec: list[float] = []
+            trk: list[float] = []
+            found = 0
+            while True:
+                t1 = time.perf_counter()
+                ok, img = cap.read()
+                if not ok:
+                    break
+                dec.append(ms_since(t1))
+                t1 = time.perf_counter()
+                found += rt.detect(times[len(trk)], np.asarray(img, dtype=np.uint8)).both
+                trk.append(ms_since(t1))
+            cap.release()
+            if replay is None or sum(dec) + sum(trk) < sum(replay[0]) + sum(replay[1]):
+                replay = (dec, trk, found)
 
     both, med, mx = errors(dets, truth)
     a_both, a_med, a_mx = errors(acq_dets, truth)
@@ -230,13 +235,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"full-frame / tracking (medians): {ratio:.1f}×  (both masks full-frame: "
           f"{ratio_full:.1f}×)   target ≥ 25×")
     if replay is not None:
-        (t_dec, n_dec, _), (t_trk, n_trk, f_trk) = replay["decode"], replay["decode+track"]
-        add = 100 * (t_trk - t_dec) / t_dec
-        print(f"MJPEG replay of {n_dec} frames ({args.avi.stat().st_size / 1e6:.1f} MB): decode "
-              f"{1e3 * t_dec / n_dec:.2f} ms/frame ({n_dec / t_dec:.0f} fps); decode + track "
-              f"{1e3 * t_trk / n_trk:.2f} ms/frame ({n_trk / t_trk:.0f} fps); tracking adds "
-              f"{add:+.1f} % (target ≤ 15 %); both LEDs on {100 * f_trk / n_trk:.1f} % of the "
-              f"decoded frames")
+        dec, trk, found = replay
+        n = len(dec)
+        add = 100 * sum(trk[1:]) / sum(dec[1:])  # the first frame is a full-frame search
+        print(f"MJPEG replay of {n} frames ({args.avi.stat().st_size / 1e6:.1f} MB): decode "
+              f"{statistics.median(dec):.2f} ms/frame median ({1e3 * n / sum(dec):.0f} fps); "
+              f"tracking right after each decode {statistics.median(trk):.3f} ms median "
+              f"(cold caches); tracking adds {add:.1f} % to decoding (target ≤ 15 %); both "
+              f"LEDs on {100 * found / n:.1f} % of the decoded frames")
     print(f"(cv2 {cv2.__version__}, numpy {np.__version__}, {os.cpu_count()} CPUs, "
           f"cv2 threads {cv2.getNumThreads()})")
     return 0

@@ -20,7 +20,7 @@ import pytest
 
 from evls.geometry import rpy_to_matrix
 from evls.optics.refraction import refract
-from evls.sim.render import Pose, Renderer, VehicleLook
+from evls.sim.render import Pose, Renderer, Ripple, VehicleLook
 from evls.sim.scene import SCENARIOS, make_scene
 from evls.sim.simulate import sim_camera
 from evls.sim.trajectory import Trajectory
@@ -77,6 +77,17 @@ def _pose(traj: Trajectory, t: float) -> Pose:
             float(p.pitch[0]))
 
 
+def _ripple_of(r: Renderer) -> Ripple | None:
+    """The renderer's water surface (a private attribute: None if it is not there)."""
+    ripple = getattr(r, "_ripple", None)
+    return ripple if isinstance(ripple, Ripple) else None
+
+
+def _tol(r: Renderer) -> float:
+    """Error allowed against :func:`_rippled_truth`, px: tight when the ripple is traced."""
+    return 1.0 if _ripple_of(r) is not None else 2.0
+
+
 def _rippled_truth(r: Renderer, t: float, pose: Pose) -> tuple[FloatArray, FloatArray]:
     """Where the strip centres appear through the rippled surface at time t (raw px).
 
@@ -85,7 +96,7 @@ def _rippled_truth(r: Renderer, t: float, pose: Pose) -> tuple[FloatArray, Float
     Falls back to the flat-surface truth if the renderer has no ripple.
     """
     flat = r.led_centres_px(pose)
-    ripple = getattr(r, "_ripple", None)
+    ripple = _ripple_of(r)
     if ripple is None:
         return flat
     x, y, z, yaw, roll, pitch = pose
@@ -301,7 +312,8 @@ def test_naraha_sequence(naraha: Renderer, tape_mask: npt.NDArray[np.uint8]) -> 
     e, fe = np.array(errs), np.array(flat_errs)
     print(f"naraha: both found on {found}/{both_visible} visible frames; error vs rippled "
           f"truth mean {e.mean():.3f} max {e.max():.3f} px; vs flat truth max {fe.max():.2f}")
-    assert e.max() <= 1.0  # never on the tape or glare
+    # Never on the tape or glare; against the traced truth the ripple is accounted for.
+    assert e.max() <= _tol(naraha)
     assert fe.max() <= 2.0
     assert both_visible >= 60  # the sequence does pass under the tape
     assert found >= 0.99 * both_visible
@@ -324,7 +336,7 @@ def test_naraha_acquisition_from_scratch(naraha: Renderer,
         assert det.mode == "acquire"
         assert det.both, (t, det.reason)
         red, green = _rippled_truth(naraha, float(t), pose)
-        assert max(_err(det, "red", red), _err(det, "green", green)) <= 1.0
+        assert max(_err(det, "red", red), _err(det, "green", green)) <= _tol(naraha)
         n += 1
     assert n >= 6
 
@@ -347,7 +359,7 @@ def test_next_to_the_tape(naraha: Renderer, tape_mask: npt.NDArray[np.uint8],
             det = tracker.detect(t, img)
             assert det.both, (frac, k, det.reason)
             red, green = _rippled_truth(naraha, t, pose)
-            assert max(_err(det, "red", red), _err(det, "green", green)) <= 1.0
+            assert max(_err(det, "red", red), _err(det, "green", green)) <= _tol(naraha)
             assert det.mode == ("acquire" if k == 0 else "track")
             checked += 1
         if checked >= 6:

@@ -221,8 +221,9 @@ class TrackerSettings:
         strip_to_baseline: a strip's image length (``length_px``) over the red–green
             separation; the hardware's ratio (80 mm strips, 200 mm apart: 0.4), or None to
             skip the test. Measured 0.37–0.45 over the tank on still water.
-        strip_ratio_tol: allowed relative deviation from ``strip_to_baseline`` (ripple
-            distorts deep strips by up to ~27 %): it catches strips cut by a third or more.
+        strip_ratio_tol: allowed relative shortfall from ``strip_to_baseline`` (ripple
+            distorts deep strips by up to ~27 %): it catches strips cut by a third or more;
+            twice as much is allowed on the long side.
         strip_axis_rad: angle between a strip's long axis and the red→green baseline, rad
             (π/2: strips mounted across the vehicle), or None to skip the test.
         axis_tol_rad: tolerance of the axis tests (baseline angle, strips parallel), rad.
@@ -232,6 +233,8 @@ class TrackerSettings:
         hist_length_tol_rel: … plus this fraction of it (ripple distorts deep strips by
             ~8 % RMS from frame to frame) …
         hist_length_rate: … plus this fraction per second since the last fix (1/s).
+        hist_length_stretch: extra allowance for a *longer* strip, as a fraction of the
+            average (the ripple stretches deep strips by up to a third).
         length_gain: gain of the running average of a strip's length (per accepted fix).
         hist_strength_ratio: a blob's peak may be this factor above or below the last fix's,
             times (1 + Δt/s).
@@ -283,6 +286,7 @@ class TrackerSettings:
     hist_length_tol_px: float = 1.5
     hist_length_tol_rel: float = 0.12
     hist_length_rate: float = 0.05
+    hist_length_stretch: float = 0.4
     length_gain: float = 0.2
     hist_strength_ratio: float = 1.6
     lone_radius_px: float = 150.0
@@ -712,33 +716,8 @@ class LedTracker:
             rbg = np.partition(ring, kk, axis=0)[kk].astype(np.float64)  # own, o1, o2
             e_loc = float(rbg[0] - max(rbg[1], rbg[2]))
             d_loc = float(rbg[0])
-            # Alien light: white light over the LED, i.e. against the local background, light
-            # in all three channels, and more of the other colours than this LED's own light
-            # carries (its other/own ratio, measured on the core's unclipped pixels, plus a
-            # margin). That is a white band of a tape or the halo of glare over the LED,
-            # which covers part of it. Coloured surfaces are not alien (the body is redder
-            # than the water, but darker in blue), and pixels whose 3×3 mean touches a
-            # clipped own channel are exempt (clipping inflates the ratio).
-            own = _subs(p.own, float(rbg[0]), cv2.CV_32F)
-            q1 = _subs(p.p1, float(rbg[1]), cv2.CV_32F)
-            q2 = _subs(p.p2, float(rbg[2]), cv2.CV_32F)
-            oth = cv2.max(q1, q2)
-            lit = _cmps(own, s.alien_dn, cv2.CMP_GT)
-            clipped = _cmps(p.uc, s.alien_max_dn, cv2.CMP_GE)
-            if cv2.countNonZero(clipped):
-                lit = cv2.bitwise_and(lit, cv2.bitwise_not(cv2.dilate(clipped, self._nms_kernel)))
-            unsat = cv2.bitwise_and(lit, lit, mask=core)
-            if cv2.countNonZero(unsat) >= 3:
-                um = unsat > 0
-                rat = oth[um] / own[um]
-                rho = float(np.partition(rat, rat.size // 2)[rat.size // 2])
-            else:
-                rho = s.alien_ratio_default
-            lim = min(max(rho + s.alien_margin, s.alien_ratio_min), s.alien_ratio_max)
-            alien = cv2.bitwise_and(
-                cv2.bitwise_and(lit, _cmps(cv2.min(q1, q2), s.alien_dn, cv2.CMP_GT)),
-                _cmps(cv2.addWeighted(oth, 1.0, own, -lim, 0.0), s.alien_margin_dn, cv2.CMP_GT))
-            if cv2.countNonZero(alien):
+            alien = self._alien(p, core, rbg)
+            if alien is not None:
                 sc[alien > 0] = 0.0
                 bad = alien if bad is None else cv2.bitwise_or(bad, alien)
         else:
@@ -777,6 +756,45 @@ class LedTracker:
             length=_SQRT12 * math.sqrt(lam1), width=_SQRT12 * math.sqrt(lam2), axis=axis,
             purity=e_sum / d_sum if d_sum > 0 else 0.0, contact=contact,
             touches_edge=sx == 0 or sy == 0 or sx + sw == w or sy + sh == h)
+
+    def _alien(self, p: _Planes, core: Arr, rbg: npt.NDArray[np.float64]) -> Arr | None:
+        """Alien light near a blob: the 0/255 mask, or None if there is none.
+
+        White light over the LED, i.e. against the local background ``rbg`` (own, o1, o2),
+        light in all three channels, and more of the other colours than this LED's own light
+        carries (its other/own ratio, measured on the core's unclipped pixels, plus a
+        margin). That is a white band of a tape or the halo of glare over the LED, which
+        covers part of it. Coloured surfaces are not alien (the body is redder than the
+        water, but darker in blue), and pixels whose 3×3 mean touches a clipped own channel
+        are exempt (clipping inflates the ratio).
+        """
+        s = self.settings
+        # Cheap bound first: no pixel can be alien unless both other channels rise by more
+        # than alien_dn somewhere (the green LED's own light is nearly red-free).
+        _, hi, _, _ = cv2.minMaxLoc(cv2.min(p.p1, p.p2))
+        if hi - min(rbg[1], rbg[2]) <= s.alien_dn:
+            return None
+        own = _subs(p.own, float(rbg[0]), cv2.CV_32F)
+        q1 = _subs(p.p1, float(rbg[1]), cv2.CV_32F)
+        q2 = _subs(p.p2, float(rbg[2]), cv2.CV_32F)
+        oth = cv2.max(q1, q2)
+        lit = _cmps(own, s.alien_dn, cv2.CMP_GT)
+        clipped = _cmps(p.uc, s.alien_max_dn, cv2.CMP_GE)
+        if cv2.countNonZero(clipped):
+            lit = cv2.bitwise_and(lit, cv2.bitwise_not(cv2.dilate(clipped, self._nms_kernel)))
+        unsat = cv2.bitwise_and(lit, lit, mask=core)
+        if cv2.countNonZero(unsat) >= 3:
+            um = unsat > 0
+            rat = oth[um] / own[um]
+            rho = float(np.partition(rat, rat.size // 2)[rat.size // 2])
+        else:
+            rho = s.alien_ratio_default
+        lim = min(max(rho + s.alien_margin, s.alien_ratio_min), s.alien_ratio_max)
+        excess = cv2.addWeighted(oth, 1.0, own, -lim, 0.0)
+        alien = cv2.bitwise_and(
+            cv2.bitwise_and(lit, _cmps(cv2.min(q1, q2), s.alien_dn, cv2.CMP_GT)),
+            _cmps(excess, s.alien_margin_dn, cv2.CMP_GT))
+        return alien if cv2.countNonZero(alien) else None
 
     def _gaussian(self, sigma: float, r: int) -> F32Array:
         """A (2r+1)² Gaussian weight of σ = ``sigma`` px, peak 1 (cached)."""
@@ -844,9 +862,10 @@ class LedTracker:
             # Both strips and the baseline are in the vehicle's deck, so their image lengths
             # keep the hardware's ratio (to ±10 % through the lens and the water): a strip
             # cut short by something lying over it fails — even both at once.
+            # (Twice as loose on the long side: the ripple stretches deep strips.)
             for name, b in (("red", r), ("green", g)):
                 k = b.length / (s.strip_to_baseline * sep)
-                if abs(k - 1.0) > s.strip_ratio_tol:
+                if not 1.0 - s.strip_ratio_tol <= k <= 1.0 + 2 * s.strip_ratio_tol:
                     return (f"{name} strip {b.length:.1f} px for a {sep:.1f} px baseline "
                             f"(partly covered?)"), 0
         base = math.atan2(dv, du)
@@ -909,10 +928,13 @@ class LedTracker:
         if dt > s.lone_timeout_s:
             return ""
         grow = 1.0 + dt
-        # The length follows depth, slowly: its tolerance grows little with time.
+        # The length follows depth, slowly: its tolerance grows little with time. A strip
+        # partly covered looks shorter, so that side is tight; the ripple can stretch a
+        # deep strip by a third, and a merge with clutter is caught elsewhere, so the long
+        # side is loose.
         tol = s.hist_length_tol_px + tk.length_ref * (s.hist_length_tol_rel
                                                       + s.hist_length_rate * dt)
-        if abs(b.length - tk.length_ref) > tol:
+        if not -tol <= b.length - tk.length_ref <= tol + s.hist_length_stretch * tk.length_ref:
             return f"{colour}: length {b.length:.1f} px, was {tk.length_ref:.1f}"
         ratio = b.peak / tk.strength_peak
         if not 1 / (s.hist_strength_ratio * grow) <= ratio <= s.hist_strength_ratio * grow:
