@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, NoReturn
 from evls import __version__
 
 if TYPE_CHECKING:
+    from evls.app import RunState
     from evls.sim.simulate import SimulateResult
 
 logger = logging.getLogger("evls")
@@ -175,6 +176,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"serial: {endpoints.serial}   sonar: {endpoints.sonar}   camera: "
               f"{endpoints.camera}", flush=True)
         print(f"recording into {state.folder}", flush=True)
+        if state.viewer_url:
+            print(f"viewer: {state.viewer_url}   (the calibration page is not yet available)",
+                  flush=True)
 
     summary = asyncio.run(run_demo(dive, args.duration, ready))
     print(_describe_run(summary))
@@ -196,13 +200,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     try:
         daemon = Daemon(cfg)
-        summary = asyncio.run(daemon.run(duration_s=args.duration,
-                                         ready=lambda st: print(f"recording into {st.folder}",
-                                                                flush=True)))
+        summary = asyncio.run(daemon.run(duration_s=args.duration, ready=_print_ready))
     except (CalibrationError, SourceError) as exc:
         raise UsageError(str(exc)) from None
     print(_describe_run(summary))
     return 0
+
+
+def _print_ready(state: RunState) -> None:
+    print(f"recording into {state.folder}", flush=True)
+    if state.viewer_url:
+        print(f"viewer: {state.viewer_url}", flush=True)
 
 
 def _describe_run(summary: dict) -> str:  # type: ignore[type-arg]

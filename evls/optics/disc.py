@@ -587,12 +587,17 @@ class MarkerAverager:
                     (d.center_px[0], d.center_px[1], d.area_px, self._glare(image_bgr, d)))
 
     def _glare(self, image: npt.NDArray[np.generic], d: DiscFit) -> bool:
+        """Saturated white on the disc itself or its rim (a glint, a tape's white band)."""
         area = d.predicted_area_px or d.area_px
-        r = int(math.sqrt(area / math.pi) * 1.3) + 3
-        u, v = (round(c) for c in d.centroid_px)
+        r = math.sqrt(area / math.pi) + 2.0
+        u, v = d.centroid_px
         h, w = image.shape[:2]
-        win = np.asarray(image[max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)])
-        return bool(np.any(win.min(axis=2) > self.glare_dn))
+        x0, x1 = max(int(u - r), 0), min(int(u + r) + 2, w)
+        y0, y1 = max(int(v - r), 0), min(int(v + r) + 2, h)
+        win = np.asarray(image[y0:y1, x0:x1])
+        ys, xs = np.mgrid[y0:y1, x0:x1]
+        inside = (xs - u) ** 2 + (ys - v) ** 2 <= r * r
+        return bool(np.any((win.min(axis=2) > self.glare_dn) & inside))
 
     def clean_samples(self, name: str) -> npt.NDArray[np.float64]:
         """(K, 2) the centres of marker ``name`` from the frames that passed, px."""
