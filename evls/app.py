@@ -79,7 +79,6 @@ class Daemon:
         self._seq = 0
         self._t0: float | None = None
         self._wake = asyncio.Event()
-        self._frame_arrival: dict[float, float] = {}
         self._last_t = [-float("inf")] * 3  # newest stamp per stream (camera, serial, sonar)
         self._last_wall = [-float("inf")] * 3  # when it arrived (monotonic)
         self._work: queue.SimpleQueue[tuple[Sample, float] | None] = queue.SimpleQueue()
@@ -144,20 +143,27 @@ class Daemon:
                 self._run_command(item[1], item[2])  # type: ignore[misc]
                 continue
             s, t_arrival = item
-            if isinstance(s, Frame):
-                self._frame_arrival[s.t] = t_arrival
             for pose in self.pipeline.feed(s):
                 self._emit(pose)
+            if isinstance(s, Frame):
+                quick = self.pipeline.quick_pose
+                if quick is not None:
+                    self._show(quick, t_arrival)
             if isinstance(s, Frame) and self.viewer is not None and s.index % 5 == 0:
                 self._thumb = draw_detections(s.image, self.pipeline.last_detections)
         for pose in self.pipeline.finish():
             self._emit(pose)
 
     def _emit(self, pose: Pose) -> None:
+        """An exact pose (fused with the serial samples around its time): into poses.csv."""
         self.poses.write(pose)
         self.state.poses += 1
+        if pose.status != "ok" or self.state.last_pose is None:
+            self._show(pose, None)  # the display learns of gaps from the exact path
+
+    def _show(self, pose: Pose, t_arrival: float | None) -> None:
+        """A pose for the operator: the frame's quick pose as soon as its LEDs are found."""
         self.state.last_pose = pose
-        t_arrival = self._frame_arrival.pop(pose.t, None)
         if t_arrival is not None:
             lat = self.state.latency_ms
             lat.append(1e3 * (time.monotonic() - t_arrival))

@@ -121,6 +121,7 @@ class Pipeline:
         self.counters = PipelineCounters()
         self.tracker = LedTracker(expect=self._expect)
         self.last_detections: Detections | None = None
+        self.quick_pose: Pose | None = None
         self.refined_markers: list[MarkerSpec] = []
         self.fit: CameraFit | None = None
         self.fusion: Fusion | None = None
@@ -231,11 +232,27 @@ class Pipeline:
             self._calibrate(frame)
         det = self.tracker.detect(frame.t, frame.image)
         self.last_detections = det
+        self.quick_pose = self._quick_pose(frame.t, det)
         self._pending.append(_Pending(
             frame.t,
             None if det.red is None else det.red.px,
             None if det.green is None else det.green.px,
         ))
+
+    def _quick_pose(self, t: float, det: Detections) -> Pose | None:
+        """The pose from this frame's LEDs at once, with depth and attitude extrapolated to its
+        time: what the live display shows (no wait for the serial line to catch up). The exact
+        pose, fused once the serial samples around t have arrived, is what poses.csv keeps;
+        the two differ by the extrapolation, typically well under a millimetre."""
+        f = self.fusion
+        if f is None or det.red is None or det.green is None:
+            return None
+        depth = f.depth_at(t)
+        if depth is None:
+            return None
+        roll, pitch, _ = f.attitude_at(t)
+        x, y, z, yaw = f.loc.both(det.red.px, det.green.px, depth, roll, pitch)
+        return Pose(t, x, y, z, yaw, roll, pitch, "ok")
 
     def _on_line(self, line: Line) -> None:
         assert self.fusion is not None
