@@ -79,6 +79,7 @@ class Daemon:
         self._seq = 0
         self._t0: float | None = None
         self._wake = asyncio.Event()
+        self._calibrated_at: float | None = None
         self._last_t = [-float("inf")] * 3  # newest stamp per stream (camera, serial, sonar)
         self._last_wall = [-float("inf")] * 3  # when it arrived (monotonic)
         self._work: queue.SimpleQueue[tuple[Sample, float] | None] = queue.SimpleQueue()
@@ -148,7 +149,12 @@ class Daemon:
             if isinstance(s, Frame):
                 quick = self.pipeline.quick_pose
                 if quick is not None:
-                    self._show(quick, t_arrival)
+                    if self._calibrated_at is None:
+                        self._calibrated_at = time.monotonic()
+                    # Frames that queued up while the markers were being refined measure the
+                    # start-up, not the latency: count from those that arrived after it.
+                    steady = t_arrival >= self._calibrated_at
+                    self._show(quick, t_arrival if steady else None)
             if isinstance(s, Frame) and self.viewer is not None and s.index % 5 == 0:
                 self._thumb = draw_detections(s.image, self.pipeline.last_detections)
         for pose in self.pipeline.finish():
