@@ -75,6 +75,14 @@ def evaluate_poses(out: Path, dive: Path) -> dict[str, Any]:
     both_visible = (leds["red_visible"] > 0) & (leds["green_visible"] > 0) if leds is not None \
         else np.ones(n, bool)
     inside = (depth <= 1.0) & (np.abs(tru[:, 0]) <= 1.0) & (np.abs(tru[:, 1]) <= 1.0)
+    # Frames while the depth sensor was silent (a simulated serial fault) cannot get a fix
+    # however good the vision is: the second fix rate leaves them out.
+    sensors_up = np.ones(n, bool)
+    hidden = dive / "truth" / "serial.json"
+    if hidden.exists():
+        silence = json.loads(hidden.read_text()).get("silence_s")
+        if silence:
+            sensors_up = ~((t >= silence[0]) & (t <= silence[1] + 0.6))
     bands = {f"{lo:g}-{hi:g} m": stats_mm(np.where(ok & (depth >= lo) & (depth < hi), err3,
                                                    np.nan)) for lo, hi in DEPTH_BANDS}
     have = ok | pred
@@ -85,6 +93,8 @@ def evaluate_poses(out: Path, dive: Path) -> dict[str, Any]:
         "lost": int((status == "lost").sum()),
         "fix_rate_both_visible": round(float(ok[both_visible].mean()), 5) if both_visible.any()
         else None,
+        "fix_rate_both_visible_depth_up": round(float(ok[both_visible & sensors_up].mean()), 5)
+        if (both_visible & sensors_up).any() else None,
         "position_3d_mm": stats_mm(np.where(ok, err3, np.nan)),
         "horizontal_mm": stats_mm(np.where(ok, errh, np.nan)),
         "vertical_mm": stats_mm(np.where(ok, errv, np.nan)),
@@ -157,7 +167,8 @@ def format_report(result: dict[str, Any]) -> str:
     lines = [
         f"{result['dive']} — method {result.get('method') or '?'}",
         f"  frames {p['frames']}: ok {p['ok']}, predicted {p['predicted']}, lost {p['lost']}; "
-        f"fix rate where both LEDs visible {100 * (p['fix_rate_both_visible'] or 0):.2f} %",
+        f"fix rate where both LEDs visible {100 * (p['fix_rate_both_visible'] or 0):.2f} % "
+        f"({100 * (p['fix_rate_both_visible_depth_up'] or 0):.2f} % outside serial silences)",
         "  position error, mm:",
         row("3D", p["position_3d_mm"]),
         row("horizontal", p["horizontal_mm"]),

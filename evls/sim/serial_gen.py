@@ -19,6 +19,7 @@ receiver would split it, and CR is stripped.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,8 @@ from evls.sim.trajectory import Trajectory
 from evls.wire.nmea import AttitudeSentence, DepthSentence, format_attitude, format_depth
 
 G = 9.80665
+SILENCE_S = 2.0
+"""How long the serial line goes quiet in a faulted dive, s."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +42,7 @@ class SerialTruth:
     yaw_offset_deg: float  # IMU yaw = offset − map yaw (deg), at t = 0
     yaw_drift_deg_per_min: float
     boot_ms: int
+    silence_s: tuple[float, float] | None = None  # the line went quiet from .. to (host s)
 
 
 def simulate_serial(
@@ -124,7 +128,8 @@ def simulate_serial(
     lines = [(t + 0.006 + abs(rng.normal(0, 0.001)), raw) for t, raw in lines]
     lines.sort(key=lambda x: x[0])
     if faults:
-        lines = _inject_faults(lines, rng, t_start, t_end)
+        lines, silence_at = _inject_faults(lines, rng, t_start, t_end)
+        truth = dataclasses.replace(truth, silence_s=(silence_at, silence_at + SILENCE_S))
     return lines, truth
 
 
@@ -135,7 +140,7 @@ def _vehicle_ms(truth: SerialTruth, t: float) -> int:
 
 def _inject_faults(
     lines: list[tuple[float, bytes]], rng: np.random.Generator, t_start: float, t_end: float
-) -> list[tuple[float, bytes]]:
+) -> tuple[list[tuple[float, bytes]], float]:
     out: list[tuple[float, bytes]] = []
     dur = t_end - t_start
     silence_at = t_start + dur * float(rng.uniform(0.3, 0.7))
@@ -143,7 +148,7 @@ def _inject_faults(
     bursts = sorted(float(t) for t in rng.uniform(t_start + 1, t_end - 1, n_bursts)) if n_bursts \
         else []
     for t, raw in lines:
-        if silence_at <= t < silence_at + 2.0:
+        if silence_at <= t < silence_at + SILENCE_S:
             continue  # the line went quiet (a loose connector)
         while bursts and t >= bursts[0]:
             tb = bursts.pop(0)
@@ -159,7 +164,7 @@ def _inject_faults(
         elif u < 0.008:  # bytes lost: the line is cut short
             raw = raw[: int(rng.integers(3, len(raw) - 1))]
         out.append((t, raw))
-    return out
+    return out, silence_at
 
 
 def depth_from_pressure(p_mbar: float, surface_mbar: float, density_kg_m3: float) -> float:
