@@ -51,16 +51,18 @@ def main() -> None:
             ev = json.loads((out / "eval.json").read_text())
             rows.append((scenario, seed, method, ev))
     print(f"{'scenario':<9} {'seed':>5} {'method':<10} {'3D mean':>8} {'p95':>7} {'max':>8} "
-          f"{'in cube':>8} {'below':>8} {'fix %':>7} {'>100mm':>6} {'yaw°':>6}")
+          f"{'in cube':>8} {'below':>8} {'fix %':>7} {'fix %*':>7} {'>100mm':>6} {'yaw°':>6}")
     for scenario, seed, method, ev in rows:
         p = ev["poses"]
         print(f"{scenario:<9} {seed:>5} {method:<10} {p['position_3d_mm']['mean']:>8.2f} "
               f"{p['position_3d_mm']['p95']:>7.2f} {p['position_3d_mm']['max']:>8.1f} "
               f"{p['inside_cube_mm']['mean'] or float('nan'):>8.2f} "
               f"{p['below_cube_mm']['mean'] or float('nan'):>8.1f} "
-              f"{100 * (p['fix_rate_both_visible'] or 0):>7.2f} {p['frames_over_100mm']:>6} "
+              f"{100 * (p['fix_rate_both_visible'] or 0):>7.2f} "
+              f"{100 * (p['fix_rate_both_visible_depth_up'] or 0):>7.2f} "
+              f"{p['frames_over_100mm']:>6} "
               f"{p['yaw_deg']['mean']:>6.2f}")
-    print()
+    print("fix %* = outside the simulated serial silence (no depth, so no fix can be had)\n")
     for scenario, seed, method, ev in rows:
         c = ev.get("cloud")
         if method != "refractive" or not c:
