@@ -43,6 +43,7 @@ import numpy.typing as npt
 
 from evls.fusion import Pose
 from evls.geometry import rpy_to_matrix
+from evls.wire.imagenex import ping_period_s
 
 __all__ = [
     "FIRST_BYTES_LATENCY_S",
@@ -74,19 +75,6 @@ FIRST_BYTES_LATENCY_S: Final = 0.0003
 #: Extra time per ping cycle beyond the ping period, s: the reply's transfer, LAN and the host's
 #: turnaround before it sends the next command (protocols.md §1.7; ~0.8 ms).
 TURNAROUND_S: Final = 0.0008
-
-
-def ping_period_s(range_m: float, sound_speed_m_s: float = 1480.0) -> float:
-    """Time from command to reply, s: ``max(1/190, 2R/c + 3 ms)`` (protocols.md §1.7).
-
-    Args:
-        range_m: Full-scale range, m.
-        sound_speed_m_s: Speed of sound, m/s.
-
-    Returns:
-        The ping period, s (9.76 ms at 5 m and 1480 m/s).
-    """
-    return max(1.0 / 190.0, 2.0 * range_m / sound_speed_m_s + 0.003)
 
 
 def ping_times(

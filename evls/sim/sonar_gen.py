@@ -88,6 +88,7 @@ from evls.wire.imagenex import (
     RANGE_CODES,
     SonarReturn,
     encode_return,
+    ping_period_s,
     range_code_for,
 )
 
@@ -232,19 +233,6 @@ class SonarFaults:
     garbage_per_min: float = 1.5
     corrupt_per_min: float = 3.0
     spurious_per_min: float = 12.0
-
-
-def ping_period_s(range_m: float, sound_speed_m_s: float = 1480.0) -> float:
-    """Time from command to reply, s: ``max(1/190, 2R/c + 3 ms)`` (protocols.md §1.7).
-
-    Args:
-        range_m: Full-scale range, m.
-        sound_speed_m_s: Speed of sound, m/s.
-
-    Returns:
-        The ping period, s (9.76 ms at 5 m and 1480 m/s).
-    """
-    return max(1.0 / 190.0, 2.0 * range_m / sound_speed_m_s + 0.003)
 
 
 @dataclass(frozen=True)

@@ -914,3 +914,16 @@ class ReturnStreamParser:
             pos = start + length
         del buf[:pos]
         return out
+
+
+def ping_period_s(range_m: float, sound_speed_m_s: float = 1480.0) -> float:
+    """Time from command to reply, s: ``max(1/190, 2R/c + 3 ms)`` (protocols.md §1.7).
+
+    Args:
+        range_m: Full-scale range, m.
+        sound_speed_m_s: Speed of sound, m/s.
+
+    Returns:
+        The ping period, s (9.76 ms at 5 m and 1480 m/s).
+    """
+    return max(1.0 / 190.0, 2.0 * range_m / sound_speed_m_s + 0.003)
