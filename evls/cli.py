@@ -255,13 +255,6 @@ def cmd_calibrate_lens(args: argparse.Namespace) -> int:
     return 0
 
 
-def _not_yet(name: str) -> Callable[[argparse.Namespace], int]:
-    def run(args: argparse.Namespace) -> int:
-        raise UsageError(f"'evls {name}' is not yet available in EVLS {__version__}")
-
-    return run
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The whole command line."""
     p = _Parser(prog="evls", description="External Vision Localization System: overhead-camera "
