@@ -111,7 +111,7 @@ class _Pending:
 
 
 class Pipeline:
-    """Tracker + fusion (+ the sonar mapper, once it exists) behind one ``feed``."""
+    """Tracker + fusion + sonar mapper behind one ``feed``."""
 
     max_wait_s = 0.15
 
