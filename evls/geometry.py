@@ -73,3 +73,30 @@ def flu_to_frd(
     """Inverse of :func:`frd_to_flu`: FLU (rad) → FRD (deg), yaw in [0, 360)."""
     yaw_deg = math.degrees(yaw_offset_rad - yaw) % 360.0
     return math.degrees(roll), -math.degrees(pitch), yaw_deg
+
+
+def rpy_matrices(roll: FloatArray, pitch: FloatArray, yaw: FloatArray) -> FloatArray:
+    """Vectorised :func:`evls.geometry.rpy_to_matrix`: ``Rz(yaw) Ry(pitch) Rx(roll)``.
+
+    Args:
+        roll: (B,) rad.
+        pitch: (B,) rad.
+        yaw: (B,) rad.
+
+    Returns:
+        (B, 3, 3) rotations child → parent.
+    """
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    R = np.empty((np.size(roll), 3, 3))
+    R[:, 0, 0] = cy * cp
+    R[:, 0, 1] = cy * sp * sr - sy * cr
+    R[:, 0, 2] = cy * sp * cr + sy * sr
+    R[:, 1, 0] = sy * cp
+    R[:, 1, 1] = sy * sp * sr + cy * cr
+    R[:, 1, 2] = sy * sp * cr - cy * sr
+    R[:, 2, 0] = -sp
+    R[:, 2, 1] = cp * sr
+    R[:, 2, 2] = cp * cr
+    return R

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from evls.fusion import Pose
-from evls.geometry import rpy_to_matrix
+from evls.geometry import rpy_matrices, rpy_to_matrix
 from evls.mapping.beams import (
     FIRST_BYTES_LATENCY_S,
     REPLY_LATENCY_S,
@@ -26,7 +26,6 @@ from evls.mapping.beams import (
     ping_period_s,
     ping_times,
     place,
-    rpy_matrices,
 )
 from evls.mapping.mapper import MapSettings, SonarMapper
 from evls.sim.scene import SCENARIOS, Scene, Tank

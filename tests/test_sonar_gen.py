@@ -26,7 +26,6 @@ from evls.sim.sonar_gen import (
     ray_box,
     ray_dome,
     ray_pipe,
-    rpy_matrices,
     simulate_sonar,
     write_truth,
 )
@@ -81,14 +80,6 @@ def wall_distance(o: np.ndarray, d: np.ndarray, radius: float = 2.5) -> float:
 
 
 # ------------------------------------------------------------------------------------ frames
-
-
-def test_rpy_matrices_match_geometry() -> None:
-    rng = np.random.default_rng(1)
-    a = rng.uniform(-3, 3, size=(20, 3))
-    R = rpy_matrices(a[:, 0], a[:, 1], a[:, 2])
-    for k in range(20):
-        np.testing.assert_allclose(R[k], rpy_to_matrix(*a[k]), atol=1e-12)
 
 
 def test_beam_rays_inside_the_cone() -> None:

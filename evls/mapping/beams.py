@@ -42,7 +42,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evls.fusion import Pose
-from evls.geometry import rpy_to_matrix
+from evls.geometry import rpy_matrices, rpy_to_matrix
 from evls.wire.imagenex import ping_period_s
 
 __all__ = [
@@ -59,7 +59,6 @@ __all__ = [
     "ping_times",
     "place",
     "pose_arrays",
-    "rpy_matrices",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -218,33 +217,6 @@ def beam_directions_sonar(head_deg: npt.ArrayLike) -> FloatArray:
     """
     th = np.radians(np.atleast_1d(np.asarray(head_deg, dtype=np.float64)))
     return np.stack([np.zeros_like(th), np.sin(th), -np.cos(th)], axis=1)
-
-
-def rpy_matrices(roll: FloatArray, pitch: FloatArray, yaw: FloatArray) -> FloatArray:
-    """Vectorised :func:`evls.geometry.rpy_to_matrix`: ``Rz(yaw) Ry(pitch) Rx(roll)``.
-
-    Args:
-        roll: (B,) rad.
-        pitch: (B,) rad.
-        yaw: (B,) rad.
-
-    Returns:
-        (B, 3, 3) rotations child → parent.
-    """
-    cr, sr = np.cos(roll), np.sin(roll)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    R = np.empty((np.size(roll), 3, 3))
-    R[:, 0, 0] = cy * cp
-    R[:, 0, 1] = cy * sp * sr - sy * cr
-    R[:, 0, 2] = cy * sp * cr + sy * sr
-    R[:, 1, 0] = sy * cp
-    R[:, 1, 1] = sy * sp * sr + cy * cr
-    R[:, 1, 2] = sy * sp * cr - cy * sr
-    R[:, 2, 0] = -sp
-    R[:, 2, 1] = cp * sr
-    R[:, 2, 2] = cp * cr
-    return R
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from evls.fusion import Pose
+from evls.geometry import rpy_matrices
 from evls.mapping.beams import (
     FIRST_BYTES_LATENCY_S,
     BeamSettings,
@@ -42,7 +43,6 @@ from evls.mapping.beams import (
     ping_period_s,
     ping_times,
     place,
-    rpy_matrices,
 )
 from evls.mapping.debris import DebrisSettings, find_debris, write_debris_report
 from evls.mapping.ply import write_ply

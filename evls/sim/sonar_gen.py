@@ -79,7 +79,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.special import ndtr
 
-from evls.geometry import rpy_to_matrix
+from evls.geometry import rpy_matrices, rpy_to_matrix
 from evls.sim.scene import Box, Dome, Pipe, Scene
 from evls.sim.trajectory import Poses
 from evls.wire.imagenex import (
@@ -117,7 +117,6 @@ __all__ = [
     "ray_pipe",
     "ray_surface",
     "ray_wall",
-    "rpy_matrices",
     "simulate_sonar",
     "sonar_frames",
     "write_truth",
@@ -272,33 +271,6 @@ class PoseSource(Protocol):
 
 # --------------------------------------------------------------------------------------------------
 # Frames
-
-
-def rpy_matrices(roll: FloatArray, pitch: FloatArray, yaw: FloatArray) -> FloatArray:
-    """Vectorised :func:`evls.geometry.rpy_to_matrix`: ``Rz(yaw) Ry(pitch) Rx(roll)``.
-
-    Args:
-        roll: (N,) rad.
-        pitch: (N,) rad.
-        yaw: (N,) rad.
-
-    Returns:
-        (N, 3, 3) rotation matrices (child → parent).
-    """
-    cr, sr = np.cos(roll), np.sin(roll)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    R = np.empty((np.size(roll), 3, 3))
-    R[:, 0, 0] = cy * cp
-    R[:, 0, 1] = cy * sp * sr - sy * cr
-    R[:, 0, 2] = cy * sp * cr + sy * sr
-    R[:, 1, 0] = sy * cp
-    R[:, 1, 1] = sy * sp * sr + cy * cr
-    R[:, 1, 2] = sy * sp * cr - cy * sr
-    R[:, 2, 0] = -sp
-    R[:, 2, 1] = cp * sr
-    R[:, 2, 2] = cp * cr
-    return R
 
 
 def sonar_frames(poses: Poses, sim: SonarSim) -> tuple[FloatArray, FloatArray]:
