@@ -101,6 +101,9 @@ PSF_SIGMA_PX = 0.7
 """σ of the optical point-spread function (Gaussian), px."""
 BLOOM_SIGMA_PX = 3.0
 """σ of the halo around very bright light (LEDs, glare), px."""
+COVER_GLARE_DN = 40.0
+"""White glare this bright (DN, in its dimmest channel) over part of an LED strip hides it
+(:meth:`Renderer.led_cover`): it outshines the deep red strip and biases any centroid."""
 BLOOM_FRACTION = 0.18
 """Fraction of the light of an LED or a glint that goes into the halo."""
 LED_RED_BGR = np.array([55.0, 70.0, 1400.0])
@@ -500,6 +503,7 @@ class Renderer:
         self._build_background()
         self._caustics = self._build_caustics(rng) if self._ripple is not None else []
         self._build_noise_bank()
+        self._last_glare: list[tuple[_Rect, F32Array]] = []
 
     # ------------------------------------------------------------------ public API
     def render(self, t: float, pose: Pose, red_on: bool = True,
@@ -529,7 +533,9 @@ class Renderer:
         else:
             frame = self._bg.copy()
         deltas = self._underwater_deltas(t, pose, red_on, green_on)
-        deltas += self._glare_deltas(t)
+        glare = self._glare_deltas(t)
+        self._last_glare = glare
+        deltas += glare
         if not deltas:
             return frame
         # The boxes that changed: background + changes + the same noise, saturated once (so a
@@ -559,6 +565,54 @@ class Renderer:
         pts = p + np.array([self.look.led_red, self.look.led_green]) @ R.T
         px = self.camera.project(pts)
         return px[0], px[1]
+
+    def led_cover(self, pose: Pose) -> tuple[float, float]:
+        """The share (0–1) of the red and of the green strip hidden from the camera in the
+        frame :meth:`render` drew last: under something floating on the water (a surface
+        marker, the tape), behind a hanging marker, or washed out by glare (at least
+        ``COVER_GLARE_DN`` of white light over it). Sampled on a 5 × 17 grid over each strip's
+        emitting rectangle, through the flat surface. An LED with any share hidden is not
+        *visible* in ``truth/leds.csv``: no tracker can measure its centre without bias there.
+
+        Args:
+            pose: ``(x, y, z, yaw, roll, pitch)`` of ``base_link`` in ``map`` (m, rad).
+        """
+        R, p = self._pose_matrix(pose)
+        lk = self.look
+        gx, gy = np.meshgrid(np.linspace(-0.5, 0.5, 5) * lk.strip_width_m,
+                             np.linspace(-0.5, 0.5, 17) * lk.strip_length_m)
+        grid = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+        out = []
+        for led in (lk.led_red, lk.led_green):
+            px = self._project_fast(p + (np.asarray(led, float) + grid) @ R.T)
+            hidden = np.ones(len(px), bool)  # off the image counts as hidden
+            uv = np.rint(np.nan_to_num(px, nan=-1.0)).astype(np.intp)
+            seen = np.flatnonzero((uv[:, 0] >= 0) & (uv[:, 0] < self.width)
+                                  & (uv[:, 1] >= 0) & (uv[:, 1] < self.height))
+            u, v = uv[seen, 0], uv[seen, 1]
+            cov = self._cov_over[v, u] > 0.5
+            for rect, img in self._last_glare:
+                sy, sx = rect.slices()
+                r = np.flatnonzero((v >= sy.start) & (v < sy.stop) & (u >= sx.start)
+                                   & (u < sx.stop))
+                lit = img[v[r] - sy.start, u[r] - sx.start].min(axis=1) >= COVER_GLARE_DN
+                cov[r[lit]] = True
+            hidden[seen] = cov
+            # Behind a hanging marker: the underwater leg of the line of sight (straight,
+            # from the LED up to its surface point) crosses the marker's disc.
+            P = p + (np.asarray(led, float) + grid) @ R.T
+            S = self._towards_camera(P)
+            for m in self.scene.markers:
+                mz = m.world[2]
+                if not mz < 0.0 or not np.any(P[:, 2] < mz):
+                    continue
+                below = P[:, 2] < mz
+                f = mz / P[below, 2]
+                Q = S[below, :2] + f[:, None] * (P[below, :2] - S[below, :2])
+                d = np.hypot(Q[:, 0] - m.world[0], Q[:, 1] - m.world[1])
+                hidden[np.flatnonzero(below)[d < m.diameter_m / 2]] = True
+            out.append(float(hidden.mean()))
+        return out[0], out[1]
 
     def marker_centres_px(self) -> dict[str, FloatArray]:
         """Raw pixels (2,) of each marker's centre (P1..P4 in air, P1'..P4' through the flat
@@ -798,6 +852,7 @@ class Renderer:
                     cov_o[sy, sx] = 1 - (1 - cov_o[sy, sx]) * (1 - lay.cov)
         if self.scene.tape is not None:
             self._draw_tape(cov_o, col_o)
+        self._cov_over = cov_o
         # What reaches the sensor from the water: through the surface, past what floats on it.
         self._glare_gain = vig * fw * (1.0 - cov_o)
         self._gain = self._glare_gain * trans
@@ -974,8 +1029,13 @@ class Renderer:
     def _project_fast(self, pts: FloatArray) -> FloatArray:
         """Pixels (N, 2) of map points (N, 3), as :meth:`RefractiveCamera.project` but with a
         fixed 5 Newton steps for the surface point (good to ~1e-9 m, for boxes and masks)."""
+        target = self._towards_camera(np.atleast_2d(pts))
+        return self.camera.lens.project((target - self._C) @ self.camera.R_map_cam)
+
+    def _towards_camera(self, P: FloatArray) -> FloatArray:
+        """Per map point (N, 3): itself if in air, else the surface point (z = 0) where the
+        ray from it to the camera refracts (5 Newton steps)."""
         C = self._C
-        P = np.atleast_2d(pts)
         target = P.copy()
         wet = P[:, 2] < 0
         if np.any(wet):
@@ -992,7 +1052,7 @@ class Renderer:
             u = dxy / np.maximum(D, 1e-12)[:, None]
             target[wet, :2] = C[:2] + u * r[:, None]
             target[wet, 2] = 0.0
-        return self.camera.lens.project((target - C) @ self.camera.R_map_cam)
+        return target
 
     def _ripple_shift_px(self, depth_m: float) -> float:
         """A generous bound (px) on how far the ripple moves things ``depth_m`` below."""

@@ -148,7 +148,11 @@ def simulate(
             t_render += time.perf_counter() - t1
             writer.write(img)
             r_px, g_px = renderer.led_centres_px(pose)
-            led_rows.append((k, times[k], *r_px, *g_px, int(red_on[k]), int(green_on[k])))
+            # Visible: not switched off by the occlusion schedule, and no part of the strip
+            # under something floating on the water or washed out by glare.
+            r_cov, g_cov = renderer.led_cover(pose)
+            led_rows.append((k, times[k], *r_px, *g_px, int(red_on[k] and r_cov == 0.0),
+                             int(green_on[k] and g_cov == 0.0)))
             if progress is not None:
                 progress(k + 1, n)
     finally:

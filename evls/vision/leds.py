@@ -207,7 +207,16 @@ class TrackerSettings:
         glare_margin_px: distance, px, within which a foreign pixel (white saturation or
             pigment) counts as touching a blob.
         max_contact: largest share of a blob's weight next to foreign pixels (more: the LED is
-            partly covered and its centroid would be biased).
+            partly covered and its centroid would be biased) …
+        raised_levels: … at the centroid level ``rel_centroid``, or at the first of these
+            higher levels (fractions of the peak) where the share is small enough again: an
+            LED beside glare or a tape loses only the tail of its bloom. The level is raised
+            too while the support holds a pixel more than ``merge_margin_dn`` (DN) plus
+            ``merge_margin_rel`` × the peak above the crest the blob's seed climbs to: it has
+            run into another light over a saddle (a strip's own ridge is not that bumpy).
+        max_shape_contact: the strip's length, width and axis are measured at the lowest
+            level where the support is not merged and at most this share of its weight
+            touches foreign pixels (else at the centroid's level).
         max_width_px: largest ``width_px`` of a strip (its image is a thin bar; measured up to
             5.6 px at 0.3 m deep, bloom included), px.
         max_length_px: largest ``length_px`` of a strip, px.
@@ -271,6 +280,10 @@ class TrackerSettings:
     alien_max_dn: float = 200.0
     glare_margin_px: int = 1
     max_contact: float = 0.02
+    raised_levels: tuple[float, ...] = (0.35, 0.5, 0.65, 0.8)
+    merge_margin_dn: float = 2.0
+    merge_margin_rel: float = 0.1
+    max_shape_contact: float = 0.05
     max_width_px: float = 7.0
     max_length_px: float = 48.0
     max_length_ratio: float = 1.7
@@ -326,6 +339,9 @@ class _Blob:
     purity: float
     contact: float
     touches_edge: bool
+    level: int = 0  # the centroid's level: 0 = rel_centroid, k = raised_levels[k - 1]
+    level_lengths: tuple[float, ...] = ()  # moment length at each level measured, px (nan:
+    # merged with other light)
 
     def detection(self) -> LedDetection:
         return LedDetection((self.u, self.v), self.peak, self.area, self.flux, self.length,
@@ -345,6 +361,8 @@ class _Track:
     strength_ref: float = 0.0  # detection reference: the last peak, decaying while missed
     strength_peak: float = 0.0  # the last accepted peak, DN
     length_ref: float = 0.0
+    level_ratio: list[float] = field(default_factory=list)  # length at raised level k over
+    # the length at the centroid level, running average over clean fixes
     active: bool = False  # found on the last frame
 
     @property
@@ -376,6 +394,16 @@ class _Track:
         # a slow average is the reference that a partly covered strip fails against.
         self.length_ref = (b.length if self.length_ref <= 0
                            else self.length_ref + length_gain * (b.length - self.length_ref))
+        if b.level == 0 and len(b.level_lengths) > 1 and b.level_lengths[0] > 0:
+            # How much shorter the strip looks at each raised level, from clean fixes only.
+            if len(self.level_ratio) != len(b.level_lengths):
+                self.level_ratio = [math.nan] * len(b.level_lengths)
+            for k, lk in enumerate(b.level_lengths):
+                r = lk / b.level_lengths[0]
+                old = self.level_ratio[k]
+                if math.isfinite(r):
+                    self.level_ratio[k] = r if not math.isfinite(old) else (
+                        old + length_gain * (r - old))
         self.active = True
 
     def miss(self, decay: float) -> None:
@@ -420,6 +448,27 @@ def _cmps(src: Arr, value: float, op: int) -> Arr:
 
 
 _FLOOD_FLAGS = 8 | cv2.FLOODFILL_FIXED_RANGE | cv2.FLOODFILL_MASK_ONLY | (1 << 8)
+
+
+def _moment_length(mo: dict[str, float]) -> float:
+    """The long-axis length √(12 λ₁) of a weight distribution's second moments, px."""
+    m00 = mo["m00"]
+    c20, c02, c11 = mo["mu20"] / m00, mo["mu02"] / m00, mo["mu11"] / m00
+    lam1 = 0.5 * (c20 + c02 + math.sqrt(max((c20 - c02) ** 2 + 4 * c11 * c11, 0.0)))
+    return _SQRT12 * math.sqrt(max(lam1, 0.0))
+
+
+def _crest(img: Arr, seed: tuple[int, int]) -> float:
+    """The value of the local maximum of ``img`` reached from ``seed`` (row, col) by steepest
+    ascent over 8-neighbours (the seed of a blob need not be its peak)."""
+    y, x = seed
+    while True:
+        y0, x0 = max(y - 1, 0), max(x - 1, 0)
+        nb = img[y0:y + 2, x0:x + 2]
+        dy, dx = np.unravel_index(int(np.argmax(nb)), nb.shape)
+        if nb[dy, dx] <= img[y, x]:
+            return float(img[y, x])
+        y, x = y0 + int(dy), x0 + int(dx)
 
 
 def _flood(img: Arr, seed: tuple[int, int], thr: float) -> U8Image:
@@ -725,16 +774,51 @@ class LedTracker:
         peak = top - e_loc
         if peak <= 0:
             return "blob below its background"
-        thr = e_loc + s.rel_centroid * peak
-        sup = _flood(sc, seed, thr)
-        # Weights E − thr on the support: zero at its edge, so the pixel grid does not matter.
-        wgt = _subs(sc, thr, cv2.CV_32F, sup)
-        np.maximum(wgt, 0.0, out=wgt)
-        mo = cv2.moments(wgt)
+        # The support and weights at the centroid level. If foreign pixels (glare, a tape's
+        # white band) touch them, or the support runs into brighter light, raise the level:
+        # a strip merely *beside* them loses only the tail of its bloom there, and the
+        # iso-contour higher up is symmetric again (the blur and the bloom are). A strip
+        # whose core they touch is partly covered and fails the contact test at every level.
+        near = cv2.dilate(bad, self._glare_kernel) if bad is not None else None
+        crest = _crest(sc, seed)
+        merge_margin = s.merge_margin_dn + s.merge_margin_rel * peak
+        shape: dict[str, float] | None = None
+        chosen: tuple[int, float, dict[str, float], Arr, float] | None = None
+        lengths: list[float] = []
+        for k, level in enumerate((s.rel_centroid, *s.raised_levels)):
+            thr_k = e_loc + level * peak
+            sup_k = _flood(sc, seed, thr_k)
+            # Weights E − thr on the support: zero at its edge, so the pixel grid does not
+            # matter.
+            wgt = _subs(sc, thr_k, cv2.CV_32F, sup_k)
+            np.maximum(wgt, 0.0, out=wgt)
+            mo_k = cv2.moments(wgt)
+            if mo_k["m00"] <= 0:
+                return "blob empty"
+            # A support holding something brighter than the seed's crest has run over a
+            # saddle into another light (a tape's red band, a neighbouring glint): above the
+            # saddle the two are apart.
+            merged = cv2.minMaxLoc(sc, sup_k)[1] > crest + merge_margin
+            lengths.append(math.nan if merged else _moment_length(mo_k))
+            if chosen is not None:
+                continue  # only the length at the higher levels (the track learns them)
+            # The share of the weight next to foreign pixels.
+            contact_k = 0.0 if near is None else float(
+                cv2.sumElems(cv2.bitwise_and(wgt, wgt, mask=near))[0]) / mo_k["m00"]
+            if shape is None and not merged and contact_k <= s.max_shape_contact:
+                shape = mo_k
+            if (contact_k <= s.max_contact and not merged) or k == len(s.raised_levels):
+                chosen = (k, thr_k, mo_k, sup_k, contact_k)
+            if k > 0 and chosen is not None:
+                break  # a raised level: the track has no use for the lengths above it
+        assert chosen is not None
+        level_k, thr, mo, sup, contact = chosen
         m00 = mo["m00"]
-        if m00 <= 0:
-            return "blob empty"
-        c20, c02, c11 = mo["mu20"] / m00, mo["mu02"] / m00, mo["mu11"] / m00
+        # The centroid from that level; the strip's length, width and axis from the lowest
+        # level that is mostly the strip alone (a higher one sees a shorter strip, and the
+        # gates on length compare with lengths measured at ``rel_centroid``).
+        sm = shape if shape is not None else mo
+        c20, c02, c11 = sm["mu20"] / sm["m00"], sm["mu02"] / sm["m00"], sm["mu11"] / sm["m00"]
         tr_ = c20 + c02
         dd = math.sqrt(max((c20 - c02) ** 2 + 4 * c11 * c11, 0.0))
         lam1, lam2 = max((tr_ + dd) / 2, 0.0), max((tr_ - dd) / 2, 0.0)
@@ -744,18 +828,12 @@ class LedTracker:
         e_sum = (m00 + (thr - e_loc) * area) / max(area, 1)
         d_sum = float(cv2.mean(p.own, sup)[0]) - d_loc
         sx, sy, sw, sh = cv2.boundingRect(sup)
-        # The share of the weight next to foreign pixels: an LED merely near glare or a tape
-        # loses a little bloom (small share); one partly covered by it loses part of its core
-        # (large share), and its centroid would be biased.
-        contact = 0.0
-        if bad is not None:
-            near = cv2.dilate(bad, self._glare_kernel)
-            contact = float(cv2.sumElems(cv2.bitwise_and(wgt, wgt, mask=near))[0]) / m00
         return _Blob(
             u=mo["m10"] / m00, v=mo["m01"] / m00, peak=peak, flux=m00, area=area,
             length=_SQRT12 * math.sqrt(lam1), width=_SQRT12 * math.sqrt(lam2), axis=axis,
             purity=e_sum / d_sum if d_sum > 0 else 0.0, contact=contact,
-            touches_edge=sx == 0 or sy == 0 or sx + sw == w or sy + sh == h)
+            touches_edge=sx == 0 or sy == 0 or sx + sw == w or sy + sh == h,
+            level=level_k, level_lengths=tuple(lengths))
 
     def _alien(self, p: _Planes, core: Arr, rbg: npt.NDArray[np.float64]) -> Arr | None:
         """Alien light near a blob: the 0/255 mask, or None if there is none.
@@ -811,6 +889,10 @@ class LedTracker:
         s = self.settings
         if b.contact > s.max_contact:
             return f"{colour}: partly covered (glare or clutter, {100 * b.contact:.0f}%)"
+        if b.level > 0:
+            why = self._raised_problem(colour, b)
+            if why:
+                return why
         if b.peak < s.min_score:
             return f"{colour}: too dim ({b.peak:.0f} DN)"
         if b.purity < s.min_purity:
@@ -939,6 +1021,31 @@ class LedTracker:
         ratio = b.peak / tk.strength_peak
         if not 1 / (s.hist_strength_ratio * grow) <= ratio <= s.hist_strength_ratio * grow:
             return f"{colour}: strength {b.peak:.0f} DN, was {tk.strength_peak:.0f}"
+        return ""
+
+    def _raised_problem(self, colour: Colour, b: _Blob) -> str:
+        """Extra test for a blob measured above the centroid level (beside glare or clutter).
+
+        Its centroid is sound only if the whole strip is there: the part of a strip that a
+        tape band or glare covers is gone at every level, and the rest is a smaller blob
+        whose core may not touch the cover. So its length at that level must be what this
+        LED's recent clean fixes had there (their ratio to the length at the centroid level
+        is learnt by the track); without such fixes it is not vouched for.
+        """
+        s = self.settings
+        tk = self._tracks[colour]
+        k = b.level
+        ratio = tk.level_ratio[k] if k < len(tk.level_ratio) else math.nan
+        dt = self._t - tk.t
+        if (not tk.known or tk.length_ref <= 0 or not math.isfinite(ratio)
+                or not math.isfinite(dt) or dt > s.lone_timeout_s):
+            return f"{colour}: beside glare or clutter, and no recent clean fix to compare"
+        seen = b.level_lengths[k] if k < len(b.level_lengths) else math.nan
+        want = ratio * tk.length_ref
+        tol = s.hist_length_tol_px + want * (s.hist_length_tol_rel + s.hist_length_rate * dt)
+        if not seen >= want - tol:
+            return (f"{colour}: partly covered (length {seen:.1f} px beside glare or clutter, "
+                    f"expected {want:.1f})")
         return ""
 
     def _position_ok(self, colour: Colour, b: _Blob, exp: ExpectedLeds | None) -> str:
