@@ -541,10 +541,12 @@ class MarkerAverager:
     up to a pixel from frame to frame, and a specular glint can sit on a disc for seconds (at
     Naraha one covered P4' and moved its refined centre by 7 px). So each marker is refined on
     many frames with the current camera's bias model; frames where saturated glare touches the
-    disc, or where its blob's area strays from that marker's usual area (a glint merged with it
-    or hiding part of it), are dropped, and the median of the rest is its centre. (The usual area
-    is the median over frames, not the predicted disc: a lower disc partly hidden behind the one
-    above it always shows less than its full area.)
+    disc, or where its blob's area strays from that marker's full area (something over part of
+    it: the vehicle passing above a lower disc, a glint), are dropped, and the median of the rest
+    is its centre. (The full area is the 90th percentile over frames, not the predicted disc: a
+    lower disc partly hidden behind the one above it always shows less than its full area.) Of
+    the rest, the densest cluster of centres is kept, as the disc does not move; a marker that
+    still sits off where the other seven put it is left out of the fit.
 
     Args:
         markers: markers with clicked (or previously refined) pixels.
@@ -552,13 +554,16 @@ class MarkerAverager:
         n: refractive index of the water.
         diameter_m: disc diameter, m.
         glare_dn: a pixel whose three channels all exceed this is glare.
-        area_tol: a frame's area may differ from the marker's median area by this fraction.
+        area_tol: a frame's area may differ from the marker's full area by this fraction.
+        cluster_px: the clean centres of a marker are those within this distance (px) of the
+            one with the most others that near (ripple moves a lower disc's image by ~1 px).
     """
 
     def __init__(self, markers: Sequence[MarkerSpec], lens: Lens, n: float = N_WATER, *,
                  diameter_m: float = 0.3, glare_dn: float = 235.0,
-                 area_tol: float = 0.08) -> None:
+                 area_tol: float = 0.08, cluster_px: float = 1.2) -> None:
         self.lens = lens
+        self.cluster_px = cluster_px
         self.n = n
         self.diameter_m = diameter_m
         self.glare_dn = glare_dn
@@ -607,9 +612,21 @@ class MarkerAverager:
         a = np.asarray(rows, dtype=np.float64)
         ok = a[:, 3] == 0
         if ok.any():
-            med = float(np.median(a[ok, 2]))
-            ok &= np.abs(a[:, 2] / med - 1.0) <= self.area_tol
-        return a[ok, :2]
+            # The reference is the disc at its fullest (the 90th percentile of its areas),
+            # not the median: the vehicle or another object can sit over it for most of the
+            # frames, and then the median is a covered disc too.
+            full = float(np.percentile(a[ok, 2], 90))
+            ok &= np.abs(a[:, 2] / full - 1.0) <= self.area_tol
+        pts = a[ok, :2]
+        if len(pts) > 2:
+            # The disc does not move: its clean centres agree to the ripple's wobble, while
+            # something passing over it drags the centre along with it, frame after frame.
+            # Keep the densest cluster (the centres within cluster_px of the sample that has
+            # the most such neighbours).
+            d = np.hypot(*(pts[:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
+            near = d <= self.cluster_px
+            pts = pts[near[int(np.argmax(near.sum(axis=1)))]]
+        return pts
 
     def best(self) -> list[MarkerSpec]:
         """Every marker with its best centre: the median of its clean frames, else its first
@@ -646,4 +663,14 @@ class MarkerAverager:
                 out.append(MarkerSpec(m.name, m.world, None))
         if sum(m.pixel is not None for m in out) < 6:
             out = best
-        return out, fit_camera(self.lens, out, self.n, initial=self.fit.camera)
+        fit = fit_camera(self.lens, out, self.n, initial=self.fit.camera)
+        diag = fit.diagnose()
+        if diag.outlier is not None and sum(m.pixel is not None for m in out) > 6:
+            # One disc was covered on most frames (or never found right): seven good markers
+            # beat eight with one wrong by pixels.
+            logger.warning("marker %s: %.1f px off where the others put it; left out of the "
+                           "fit", diag.outlier, diag.outlier_px)
+            out = [MarkerSpec(m.name, m.world, None) if m.name == diag.outlier else m
+                   for m in out]
+            fit = fit_camera(self.lens, out, self.n, initial=fit.camera)
+        return out, fit
