@@ -182,3 +182,39 @@ def test_on_the_simulator_frames() -> None:
     dc, _ = camera_pose_error(fit.camera, cam)
     print(f"\nrenderer 960×540: pixel errors {np.round(err, 3)}, camera centre {dc * 1e3:.2f} mm")
     assert err.max() < 0.3 and dc < 5e-3
+
+
+def test_averager_ignores_the_vehicle_passing_over_a_lower_disc() -> None:
+    """Over the frames the markers are averaged on, the vehicle (shallow, above the hanging
+    square) hovers over P3' and covers part of it on 12 of 16: the averaged centre stays on
+    the disc (the median over the frames of typical area was 2.9 px off here, 7 px on a dive).
+    """
+    render_mod = pytest.importorskip("evls.sim.render")
+    from evls.optics.disc import MarkerAverager
+    from evls.sim.scene import SCENARIOS, make_scene
+
+    scenario = SCENARIOS["clean"]
+    scene = make_scene(scenario, 1)
+    rig = scenario.camera
+    s = 0.5
+    lens = Lens("fisheye", (960, 540), K=[[647 * s, 0, 961.3 * s], [0, 647 * s, 538.2 * s],
+                                          [0, 0, 1]], D=[0.021, -0.006, 0.0015, -0.0003])
+    cam = RefractiveCamera(lens, look_down_rotation(math.radians(rig.tilt_deg),
+                                                    math.radians(rig.tilt_azimuth_deg),
+                                                    math.radians(rig.yaw_deg)),
+                           np.array(rig.position, dtype=float), scene.water_n)
+    renderer = render_mod.Renderer(scene, scenario, cam, seed=1)
+    true = renderer.marker_centres_px()
+    ms = [MarkerSpec(m.name, m.world, tuple(float(v) for v in true[m.name] + 1.5))
+          for m in scene.markers]
+    avg = MarkerAverager(ms, lens, scene.water_n, diameter_m=scene.markers[0].diameter_m)
+    for k in range(16):
+        # Clear of P3' (1, 1, −1) on the first 4 frames, then over it, 0.4 m deep.
+        x = 0.4 if k < 4 else 0.9 + 0.01 * k
+        avg.add(renderer.render(0.1 * k, (x, 0.95, -0.4, 0.3, 0.0, 0.0)))
+    refined, fit = avg.result()
+    got = {m.name: m.pixel for m in refined}
+    err = float(np.hypot(*(np.array(got["P3'"]) - true["P3'"])))
+    print(f"\nP3' averaged centre off by {err:.3f} px; fit RMS {fit.rms_px:.3f} px")
+    assert err < 0.3
+    assert fit.rms_px < 0.3
