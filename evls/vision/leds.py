@@ -785,8 +785,12 @@ class LedTracker:
         shape: dict[str, float] | None = None
         chosen: tuple[int, float, dict[str, float], Arr, float] | None = None
         lengths: list[float] = []
+        # Levels are fractions of the peak over the higher of the two backgrounds: the ring's
+        # and the window's (the water). A strip on the body, whose colour excess is below the
+        # water's, would otherwise have its support run out over the water around the body.
+        floor = max(e_loc, 0.0)
         for k, level in enumerate((s.rel_centroid, *s.raised_levels)):
-            thr_k = e_loc + level * peak
+            thr_k = floor + level * (top - floor)
             sup_k = _flood(sc, seed, thr_k)
             # Weights E − thr on the support: zero at its edge, so the pixel grid does not
             # matter.
