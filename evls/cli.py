@@ -73,21 +73,24 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.force:
         raise UsageError(f"{out} is not empty (use --force to overwrite)")
-    result = _run_simulation(out, args.scenario, args.seed, args.duration, args.fps, args.size)
+    result = _run_simulation(out, args.scenario, args.seed, args.duration, args.fps, args.size,
+                             args.path)
     print(_describe_simulation(result, args.scenario))
     return 0
 
 
-def _run_simulation(out: Path, scenario: str, seed: int, duration: float, fps: float,
-                    size: tuple[int, int]) -> SimulateResult:
+def _run_simulation(out: Path, scenario: str, seed: int, duration: float | None, fps: float,
+                    size: tuple[int, int], path: str = "tour") -> SimulateResult:
     from tqdm import tqdm
 
     from evls.sim.simulate import simulate
 
-    with tqdm(total=round(duration * fps), unit="frame", desc=f"simulate {scenario}",
-              disable=None, leave=False) as bar:
-        return simulate(out, scenario, seed, duration, fps, size,
-                        progress=lambda k, n: bar.update(1))
+    with tqdm(unit="frame", desc=f"simulate {scenario}", disable=None, leave=False) as bar:
+        def progress(k: int, n: int) -> None:
+            bar.total = n
+            bar.update(1)
+
+        return simulate(out, scenario, seed, duration, fps, size, progress=progress, path=path)
 
 
 def _describe_simulation(result: SimulateResult, scenario: str) -> str:
@@ -283,8 +286,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", default="naraha",
                    help="clean, naraha, tilted or occluded (default naraha)")
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    s.add_argument("--duration", type=_positive(float), default=60.0,
-                   help="dive length, s (default 60)")
+    s.add_argument("--duration", type=_positive(float), default=None,
+                   help="dive length, s (default 60 for a tour, the survey's own for a survey)")
+    s.add_argument("--path", choices=("tour", "survey"), default="tour",
+                   help="tour: the whole tank at every depth, sonar scanning 360° (default); "
+                   "survey: a slow pass 1 m above each debris object, sonar sweeping 90° down")
     s.add_argument("--fps", type=_positive(float), default=15.0,
                    help="camera frame rate, Hz (default 15)")
     s.add_argument("--size", type=_size, default=(1920, 1080),

@@ -81,7 +81,8 @@ class FusionSettings:
     accel_noise_m_s2: float = 0.05  # process noise of the constant-velocity model
     vision_noise_m: float = 0.003  # σ of one vision fix, horizontal
     fix_gap_s: float = 0.2  # a fix older than this at time t makes the pose "predicted"
-    predict_s: float = 2.0  # how long to bridge a gap in the fixes before "lost"
+    predict_s: float = 0.6  # how long to bridge a gap in the fixes before "lost": with no LED
+    # at all the constant-velocity guess drifts ~10 cm in 1 s when the vehicle starts or stops
     offset_window_s: float = 120.0  # window of the yaw-offset line fit
     history_s: float = 30.0  # how far back pose_at(t) can interpolate
     depth_window_s: float = 0.25  # half-width of the depth line fit

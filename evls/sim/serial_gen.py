@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from evls.geometry import rpy_to_matrix
-from evls.sim.trajectory import Trajectory
+from evls.sim.trajectory import SurveyTrajectory, Trajectory
 from evls.wire.nmea import AttitudeSentence, DepthSentence, format_attitude, format_depth
 
 G = 9.80665
@@ -46,7 +46,7 @@ class SerialTruth:
 
 
 def simulate_serial(
-    trajectory: Trajectory,
+    trajectory: Trajectory | SurveyTrajectory,
     depth_sensor_base: tuple[float, float, float],
     t_start: float,
     t_end: float,

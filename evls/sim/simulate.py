@@ -40,7 +40,7 @@ from evls.sim.render import Renderer, VehicleLook
 from evls.sim.scene import SCENARIOS, Scenario, make_scene
 from evls.sim.serial_gen import simulate_serial
 from evls.sim.sonar_gen import SonarSim, simulate_sonar, write_truth
-from evls.sim.trajectory import Trajectory
+from evls.sim.trajectory import SurveyTrajectory, Trajectory
 
 logger = logging.getLogger(__name__)
 
@@ -48,6 +48,10 @@ _NOT_DIVE_SETTINGS = frozenset({"source", "device", "file", "timeout_s", "reconn
 """Config keys that say where a device is, not what it did: left out of a dive's config.toml."""
 
 T0 = 0.5
+PATHS = ("tour", "survey")
+"""The vehicle's paths :func:`simulate` can fly."""
+SURVEY_SECTOR_DEG = 90.0
+"""The sonar's sector on a debris survey, degrees, centred straight down: swept in ~1.1 s."""
 """Host time of the first frame, s: a recorded dive's clock starts near 0."""
 
 
@@ -108,19 +112,36 @@ def simulate(
     out: Path,
     scenario_name: str = "naraha",
     seed: int = 0,
-    duration_s: float = 60.0,
+    duration_s: float | None = 60.0,
     fps: float = 15.0,
     size: tuple[int, int] = (1920, 1080),
     progress: Callable[[int, int], None] | None = None,
+    path: str = "tour",
 ) -> SimulateResult:
-    """Write the dive folder ``out`` (created; must not hold a dive already)."""
+    """Write the dive folder ``out`` (created; must not hold a dive already).
+
+    ``path``: ``"tour"`` (:class:`Trajectory`: the whole tank, every depth band, the sonar
+    scanning 360°) or ``"survey"`` (:class:`SurveyTrajectory`: a slow pass 1 m above each
+    debris object, the sonar sweeping a 90° sector straight down); ``duration_s`` None is
+    60 s for a tour and the survey's own length for a survey.
+    """
+    if path not in PATHS:
+        raise ValueError(f"unknown path {path!r} (choose from {', '.join(PATHS)})")
     t_begin = time.perf_counter()
     scenario = SCENARIOS[scenario_name]
     out = Path(out)
     for sub in ("calib", "truth"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     scene = make_scene(scenario, seed)
-    traj = Trajectory(seed, duration_s)
+    traj: Trajectory | SurveyTrajectory
+    if path == "survey":
+        traj = SurveyTrajectory.over(scene, seed)
+        duration_s = traj.duration_s if duration_s is None else duration_s
+        sonar_cfg = SonarConfig(sector_deg=SURVEY_SECTOR_DEG)
+    else:
+        duration_s = 60.0 if duration_s is None else duration_s
+        traj = Trajectory(seed, duration_s)
+        sonar_cfg = SonarConfig()
     camera = sim_camera(scenario, *size)
     vehicle = VehicleConfig()
     rng = np.random.default_rng([seed, 0xF7A])
@@ -178,8 +199,8 @@ def simulate(
     (out / "truth" / "serial.json").write_text(json.dumps(asdict(serial_truth), indent=2))
 
     # ---- sonar
-    sonar_cfg = SonarConfig()
     sonar = SonarSim(range_m=sonar_cfg.range_m, step_deg=sonar_cfg.step_deg,
+                     sector_deg=sonar_cfg.sector_deg, train_deg=sonar_cfg.train_angle_deg,
                      start_gain_db=sonar_cfg.start_gain_db, mount_xyz=sonar_cfg.mount_xyz,
                      mount_rpy_deg=sonar_cfg.mount_rpy_deg)
     dive = simulate_sonar(scene, traj, sonar, 0.05, t_end, seed, scenario.sonar_faults)
@@ -220,7 +241,8 @@ def simulate(
     (out / "dive.toml").write_text(
         "# A simulated dive (evls simulate). Every file here is a function of these settings.\n"
         f'producer = "evls simulate {__version__}"\n'
-        f'scenario = "{scenario.name}"\nseed = {seed}\nduration_s = {duration_s!r}\n'
+        f'scenario = "{scenario.name}"\npath = "{path}"\nseed = {seed}\n'
+        f"duration_s = {duration_s!r}\n"
         f"fps = {fps!r}\nimage_size = [{size[0]}, {size[1]}]\n"
         f'description = "{scenario.description}"\n'
     )

@@ -161,7 +161,7 @@ class SonarSim:
 
     Attributes:
         range_m: Full-scale range, m; one of the 831L ranges (0.125 … 6).
-        step_deg: Head step per ping, degrees (a multiple of 0.3); continuous 360° scan.
+        step_deg: Head step per ping, degrees (a multiple of 0.3).
         start_gain_db: Start gain, dB (0–40); 20 is the reference level of :data:`ECHO_SCALE`.
         mount_xyz: Sonar origin in ``base_link``, m.
         mount_rpy_deg: ``R_base_sonar = rpy_to_matrix(radians(roll, pitch, yaw))``, degrees. The
@@ -176,6 +176,9 @@ class SonarSim:
             edge, ~1 σ of the pulse short of the surface), ``"centre"`` its strongest sample,
             the middle one if it saturates (what the head does when command byte 5 bit0 is
             clear).
+        sector_deg: 360: continuous scan; less: the head sweeps back and forth across a
+            sector this wide (degrees, a multiple of 3) …
+        train_deg: … centred on this head angle (degrees; 0 looks straight down).
     """
 
     range_m: float = 5.0
@@ -189,6 +192,8 @@ class SonarSim:
     absorption_db_m: float = 0.17
     profile_min_range_m: float = 0.1
     profile_point: Literal["start", "centre"] = "start"
+    sector_deg: float = 360.0
+    train_deg: float = 0.0
 
     def __post_init__(self) -> None:
         range_code_for(self.range_m)  # raises for a range the head does not have
@@ -885,7 +890,16 @@ def simulate_sonar(
         c0 = int(rng.integers(0, 1200 // math.gcd(step, 1200))) * step
     else:
         c0 = round(head_start_deg * 10 / 3) + 600
-    counts = (c0 + step * np.arange(n)) % 1200
+    if sim.sector_deg >= 360.0:
+        counts = (c0 + step * np.arange(n)) % 1200
+    else:
+        # Sector mode: back and forth across the sector centred on the train angle,
+        # turning at its edges (protocols.md §5.1).
+        m = max(1, round(sim.sector_deg * 10 / 3 / 2 / step))  # steps from centre to edge
+        lo = 600 + round(sim.train_deg * 10 / 3) - m * step
+        k0 = int(rng.integers(0, 4 * m))
+        idx = (k0 + np.arange(n)) % (4 * m)  # out across the 2m steps, then back
+        counts = (lo + step * np.where(idx <= 2 * m, idx, 4 * m - idx)) % 1200
     head_deg = (counts - 600) * 3 / 10
 
     # ---- faults
