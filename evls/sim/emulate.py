@@ -1,9 +1,14 @@
 """``evls emulate DIVE``: a dive's devices, stood up as real endpoints on this machine.
 
-* **Serial**: a pseudo-terminal. Its slave path (``/dev/pts/N``) is what a client opens, exactly
-  like ``/dev/ttyUSB0``; the dive's ``serial.log`` lines are written to it at their recorded pace,
-  each with CRLF, garbage and damaged lines as recorded. Like a real UART, a line nobody reads in
-  time is lost (the pty buffer is finite; it is never allowed to block us).
+* **Serial**: a pseudo-terminal, reached through a **stable symlink** (:class:`StablePty`, like
+  udev's ``/dev/serial/by-id/…``): a client opens the link exactly like ``/dev/ttyUSB0``. The
+  kernel hands a closed pty's number (``/dev/pts/N``) to the next program that asks, so a client
+  that reopened a raw ``/dev/pts/N`` after the pty went away could open someone else's terminal;
+  the link is removed *before* the pty closes and re-pointed only *after* a new one exists, so it
+  never names a recycled pty (:meth:`DiveEmulator.unplug_serial`, :meth:`~DiveEmulator.
+  replug_serial` simulate a cable pulled and put back). The dive's ``serial.log`` lines are
+  written at their recorded pace, each with CRLF, garbage and damaged lines as recorded. Like a
+  real UART, a line nobody reads in time (or sent while unplugged) is lost and counted.
 * **Sonar**: a TCP server on ``127.0.0.1`` that speaks the IMAGENEX 831L protocol. It frames
   commands as the head would (``FE 44 … FD``, exactly 27 bytes), validates every field, and answers
   each valid command with the next return of the recording — not before that return's recorded
@@ -20,8 +25,10 @@ import contextlib
 import json
 import logging
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import time
 import tty
 from collections.abc import Callable
@@ -55,12 +62,96 @@ class EmulatorStats:
 
 @dataclass(frozen=True)
 class Endpoints:
-    """Where the emulated devices are."""
+    """Where the emulated devices are.
+
+    Attributes:
+        serial: The serial device to open: the stable link to the pty (see :class:`StablePty`).
+        sonar: ``host:port`` of the 831L head.
+        camera: The dive's video, or None.
+        camera_csv: Its ``camera.csv``, or None.
+        serial_pty: The pty the link points at now (``/dev/pts/N``; changes on a replug).
+    """
 
     serial: str
     sonar: str
     camera: str | None
     camera_csv: str | None
+    serial_pty: str = ""
+
+
+class StablePty:
+    """A pseudo-terminal behind a stable symlink, that can be unplugged and plugged back in.
+
+    ``link`` always names either nothing or the live pty: :meth:`close` removes the link before
+    it closes the pty (so nobody opens a recycled ``/dev/pts/N`` through it), :meth:`open`
+    creates the new pty first and then points the link at it atomically (``os.replace``).
+
+    Attributes:
+        link: The stable path clients open.
+        pty_path: The current pty slave (``/dev/pts/N``), ``""`` while unplugged.
+    """
+
+    def __init__(self, link: Path) -> None:
+        """Describe the device; nothing exists until :meth:`open`.
+
+        Args:
+            link: Where the symlink goes (its folder must exist).
+        """
+        self.link = Path(link)
+        self.pty_path = ""
+        self._master = -1
+        self._slave = -1
+
+    @property
+    def is_open(self) -> bool:
+        """Whether the device is plugged in."""
+        return self._master >= 0
+
+    def open(self) -> str:
+        """Plug in: a new raw, non-blocking pty, then the link to it.
+
+        Returns:
+            The new pty's slave path.
+        """
+        if self.is_open:
+            return self.pty_path
+        master, slave = os.openpty()
+        tty.setraw(slave)  # bytes pass untouched: no echo, no CR/LF translation
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        self.pty_path = os.ttyname(slave)
+        tmp = self.link.with_name(f".{self.link.name}.{os.getpid()}.tmp")
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        os.symlink(self.pty_path, tmp)
+        os.replace(tmp, self.link)  # atomic: the link never dangles or names an old pty
+        return self.pty_path
+
+    def close(self) -> None:
+        """Unplug: remove the link, then close the pty (a reader sees EIO / end of device)."""
+        with contextlib.suppress(FileNotFoundError):
+            self.link.unlink()
+        for fd in (self._master, self._slave):
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._master = self._slave = -1
+        self.pty_path = ""
+
+    def write(self, data: bytes) -> bool:
+        """Write to the pty without blocking.
+
+        Returns:
+            False if nobody can take the bytes now (unplugged, or the buffer is full: a UART
+            overrun).
+        """
+        if not self.is_open:
+            return False
+        try:
+            os.write(self._master, data)
+        except (BlockingIOError, OSError):
+            return False
+        return True
 
 
 @dataclass
@@ -109,8 +200,8 @@ class DiveEmulator:
         self.stats = EmulatorStats(recorded_bad_packets=self.rec.bad_packets)
         self._start = 0.0
         self._next_reply = 0
-        self._master = -1
-        self._slave = -1
+        # The serial device; its link lives in a private temp folder made by run().
+        self.serial = StablePty(Path(tempfile.gettempdir()) / "evls-emulate-unset" / "serial")
         self._server: asyncio.Server | None = None
         self.endpoints: Endpoints | None = None
 
@@ -129,11 +220,18 @@ class DiveEmulator:
             wait = self._due(t)
             if wait > 0:
                 await asyncio.sleep(wait)
-            try:
-                os.write(self._master, raw + b"\r\n")
+            if self.serial.write(raw + b"\r\n"):
                 self.stats.serial_lines += 1
-            except BlockingIOError:
-                self.stats.serial_dropped += 1  # nobody is reading: the UART overruns
+            else:
+                self.stats.serial_dropped += 1  # unplugged, or nobody reads: the UART overruns
+
+    def unplug_serial(self) -> None:
+        """Pull the serial cable: the link goes, the pty closes (a reader gets an I/O error)."""
+        self.serial.close()
+
+    def replug_serial(self) -> str:
+        """Put it back: a new pty behind the same link. Returns the new pty's path."""
+        return self.serial.open()
 
     # ---------------------------------------------------------------- sonar
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -217,18 +315,19 @@ class DiveEmulator:
         when ``start`` is set (at once if it is None), so a client can open its ports first.
         """
         stop = stop or asyncio.Event()
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # bytes pass untouched: no echo, no CR/LF translation
-        os.set_blocking(self._master, False)
         self._server = await asyncio.start_server(self._handle, self.sonar_host, self.sonar_port)
+        link_dir = Path(tempfile.mkdtemp(prefix="evls-emulate-"))
+        self.serial = StablePty(link_dir / "serial")
+        self.serial.open()
         port = self._server.sockets[0].getsockname()[1]
         video = find_video(self.dive)
         csv = self.dive / "camera.csv"
         self.endpoints = Endpoints(
-            serial=os.ttyname(self._slave),
+            serial=str(self.serial.link),
             sonar=f"{self.sonar_host}:{port}",
             camera=str(video) if video else None,
             camera_csv=str(csv) if csv.exists() else None,
+            serial_pty=self.serial.pty_path,
         )
         if ready is not None:
             ready(self.endpoints)
@@ -254,8 +353,8 @@ class DiveEmulator:
             stopper.cancel()
             self._server.close()
             await self._server.wait_closed()
-            os.close(self._master)
-            os.close(self._slave)
+            self.serial.close()
+            shutil.rmtree(link_dir, ignore_errors=True)
         return self.stats
 
 
@@ -267,7 +366,7 @@ def run_emulator(dive: Path, sonar_host: str = "127.0.0.1", sonar_port: int = 40
         print(f"note: {note}")
 
     def ready(ep: Endpoints) -> None:
-        print(f"serial: {ep.serial}")
+        print(f"serial: {ep.serial}  (-> {ep.serial_pty})")
         print(f"sonar:  {ep.sonar}")
         print(f"camera: {ep.camera or '(no video in this dive)'}")
         print(json.dumps({"endpoints": asdict(ep)}), flush=True)

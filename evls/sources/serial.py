@@ -9,7 +9,13 @@
   unplugged, pty closed, TCP peer gone) → status ``"reconnecting in … s (…)"``, the partial line
   is discarded and the port is reopened with backoff from 0.1 s doubling to ``reconnect_max_s``
   (1 s by default, so the source is reading again within about a second of the device coming
-  back, well inside 2 s); no bytes for ``stall_s`` while open → status ``"stalled: …"``. A
+  back, well inside 2 s); no bytes for ``stall_s`` while open → status ``"stalled: …"``.
+  **A lost pty is never reopened under the same name**: the kernel gives a closed pty's number
+  (``/dev/pts/N``) to the next program that asks, so reopening it would read another program's
+  terminal and steal its bytes. After a pty is lost, the source reopens the path only once it
+  names something new — a symlink that was re-pointed (like udev's ``/dev/serial/by-id/…`` or
+  ``evls emulate``'s stable link) or that resolves to another device; a raw ``/dev/pts/N`` path
+  stays refused (status says why, counted as an open failure). A
   consumer that falls more than ``maxsize`` lines behind loses the newest lines, counted in
   ``dropped`` (a UART cannot be paused: blocking would only move the loss into the kernel).
 * :class:`FileSerial` — a dive's ``serial.log``, every line at its recorded time on a
@@ -23,8 +29,11 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import stat
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import serial
@@ -46,6 +55,32 @@ __all__ = ["FileSerial", "LiveSerial"]
 logger = logging.getLogger(__name__)
 
 _WRITE_TIMEOUT_S = 1.0
+_PTY_DIR = "/dev/pts/"
+
+
+@dataclass(frozen=True)
+class _DeviceName:
+    """What a device path names at one moment: where it resolves, and the link itself."""
+
+    real: str  # the path with every symlink resolved
+    link_id: tuple[int, int] | None  # (st_dev, st_ino) of the symlink, None if not a symlink
+
+    @classmethod
+    def of(cls, device: str) -> _DeviceName | None:
+        """The name as it is now, or None if ``device`` is not a filesystem path (a URL)."""
+        if "://" in device:
+            return None
+        link_id = None
+        with contextlib.suppress(OSError):
+            st = os.lstat(device)
+            if stat.S_ISLNK(st.st_mode):
+                link_id = (st.st_dev, st.st_ino)
+        return cls(os.path.realpath(device), link_id)
+
+    @property
+    def is_pty(self) -> bool:
+        """A pseudo-terminal slave, whose number the kernel recycles once it closes."""
+        return self.real.startswith(_PTY_DIR)
 
 
 class LiveSerial(ThreadedSource[Line]):
@@ -88,6 +123,18 @@ class LiveSerial(ThreadedSource[Line]):
         self.max_line = max_line
         self._port: serial.SerialBase | None = None
         self._port_lock = threading.Lock()
+        self._lost_pty: _DeviceName | None = None  # the pty that went away, never to reopen
+
+    def _refusal(self) -> str | None:
+        """Why the device must not be opened now (a lost pty's recycled name), or None."""
+        lost = self._lost_pty
+        if lost is None:
+            return None
+        now = _DeviceName.of(self.device)
+        if now is None or now != lost:
+            return None  # re-pointed (a new link) or resolving elsewhere: a new device
+        return (f"{lost.real} was a pty that closed; the kernel gives its number to other "
+                f"programs, so it is not reopened — give [serial] device as a stable link")
 
     def write(self, data: bytes) -> bool:
         """Send bytes to the device, if it is open (commands to a vehicle; ``loop://`` tests).
@@ -118,7 +165,11 @@ class LiveSerial(ThreadedSource[Line]):
         opened_before = False
         self._set_status(f"opening {self.device}")
         while not self._stopping():
+            refused = self._refusal()
             try:
+                if refused is not None:
+                    raise OSError(refused)
+                name = _DeviceName.of(self.device)
                 port = serial.serial_for_url(self.device, self.baudrate, timeout=POLL_S,
                                              write_timeout=_WRITE_TIMEOUT_S)
             except (serial.SerialException, OSError, ValueError) as exc:
@@ -135,6 +186,7 @@ class LiveSerial(ThreadedSource[Line]):
             if opened_before:
                 self.counters["reconnects"] += 1
             opened_before = True
+            self._lost_pty = None
             splitter.reset()  # a partial line from before the outage is not a line
             backoff.reset()
             with self._port_lock:
@@ -159,6 +211,8 @@ class LiveSerial(ThreadedSource[Line]):
             except (serial.SerialException, OSError) as exc:
                 lost = True
                 why = f"device lost: {exc}"
+                if name is not None and name.is_pty:
+                    self._lost_pty = name
             finally:
                 with self._port_lock:
                     self._port = None
