@@ -826,7 +826,7 @@ _noise = st.lists(
 )
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(_noise, st.data())
 def test_stream_random_bytes_never_raise(parts: list[bytes], data: st.DataObject) -> None:
     stream = b"".join(parts)
