@@ -223,11 +223,16 @@ class FileCamera(ThreadedSource[Frame]):
             logger.warning("%s: %s: %d unreadable rows (%s)", self.name, self.csv, loaded.bad,
                            loaded.problem)
         self._set_status("playing")
-        rows = iter(loaded.rows)
+        # Each frame is timed by its own row: an unreadable row loses that frame only.
+        times = dict(loaded.rows)
+        last = max(times, default=-1)
         images = self._images()
         try:
-            for number, t_rec in rows:
+            for number in range(last + 1):
                 image, jpeg = next(images, (None, None))
+                t_rec = times.get(number)
+                if t_rec is None:
+                    continue  # no readable camera.csv row (counted above)
                 if image is None:
                     # The video is shorter than the csv (or this frame will not decode).
                     self.counters["bad"] += 1

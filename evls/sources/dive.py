@@ -47,11 +47,13 @@ class DiveReader:
         self.problems = DiveProblems()
         self.video = find_video(self.dive)
         csv = self.dive / "camera.csv"
-        self.frame_times: list[float] = []
+        # Frame number → time. A frame is timed by its own row, so an unreadable row loses that
+        # one frame instead of shifting every later frame onto its neighbour's time.
+        self.frame_times: dict[int, float] = {}
         if csv.exists():
             loaded = read_camera_csv(csv)
             self.problems.add("camera.csv", loaded.bad, loaded.problem)
-            self.frame_times = [t for _, t in loaded.rows]
+            self.frame_times = dict(loaded.rows)
         elif self.video is not None:
             self.problems.add("camera.csv", 1, "missing: frames cannot be timed")
         if self.video is None and not (self.dive / "serial.log").exists() and not (
@@ -60,12 +62,18 @@ class DiveReader:
             raise DiveError(f"{self.dive}: no camera, serial.log or sonar.bin in the dive folder")
 
     def frames(self) -> Iterator[Frame]:
-        """Frames in order, timed by ``camera.csv``; stops at whichever of the two ends first."""
-        if self.video is None or not self.frame_times:
+        """Frames in order, each timed by its ``camera.csv`` row (a frame without a readable row
+        is skipped); stops at whichever of the two ends first."""
+        times = self.frame_times
+        if self.video is None or not times:
             return
+        last = max(times)
         if self.video.is_dir():
             files = sorted(self.video.glob("*.png"))
-            for k, (path, t) in enumerate(zip(files, self.frame_times, strict=False)):
+            for k, path in enumerate(files[: last + 1]):
+                t = times.get(k)
+                if t is None:
+                    continue
                 img = cv2.imread(str(path), cv2.IMREAD_COLOR)
                 if img is None:
                     self.problems.add(self.video.name, 1, f"unreadable frame {path.name}")
@@ -77,12 +85,17 @@ class DiveReader:
             self.problems.add(self.video.name, 1, "OpenCV cannot open the video")
             return
         try:
-            for k, t in enumerate(self.frame_times):
+            for k in range(last + 1):
                 img, jpeg = cap.read()
                 if img is None and jpeg is None:
-                    self.problems.add(self.video.name, len(self.frame_times) - k,
-                                      f"video ends after {k} of {len(self.frame_times)} frames")
+                    missing = sum(1 for n in times if n >= k)
+                    self.problems.add(self.video.name, missing,
+                                      f"video ends after {k} frames, camera.csv times "
+                                      f"{missing} more")
                     return
+                t = times.get(k)
+                if t is None:
+                    continue  # its camera.csv row was unreadable (counted there)
                 if img is None:
                     self.problems.add(self.video.name, 1, f"frame {k} does not decode")
                     continue
