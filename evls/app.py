@@ -49,6 +49,8 @@ bit replay holds unless a stream's delivery stalls longer than this (a starved r
 then the samples of that second may be fused in another order than their stamps give."""
 FLUSH_S = 0.5
 """The recorder flushes this often (s): a crash loses at most this much."""
+CHECKPOINT_NAME = "map.npz"
+"""The map checkpoint in the recording folder (``[record] checkpoint_s``)."""
 
 _KIND = {Frame: 0, Line: 1, Chunk: 2}  # the replay's tie-break order
 
@@ -159,6 +161,8 @@ class Daemon:
                 self._thumb = draw_detections(s.image, self.pipeline.last_detections)
         for pose in self.pipeline.finish():
             self._emit(pose)
+        if self.cfg.record.checkpoint_s > 0:
+            self._checkpoint()
 
     def _emit(self, pose: Pose) -> None:
         """An exact pose (fused with the serial samples around its time): into poses.csv."""
@@ -224,10 +228,22 @@ class Daemon:
             mapper.clear()
             if self.viewer is not None:
                 self.loop.call_soon_threadsafe(self.viewer.clear_points)
+        elif what == "checkpoint":
+            self._checkpoint()
         elif what == "export":
             assert self.state.folder is not None
             n = mapper.write_ply(self.state.folder / "cloud.ply")
             logger.info("exported %d points to %s", n, self.state.folder / "cloud.ply")
+
+    def _checkpoint(self) -> None:
+        """Save the map (atomically) beside the recording: after a crash it reloads with
+        :meth:`evls.mapping.voxels.VoxelMap.load`. On the pipeline thread, like every map
+        access."""
+        assert self.state.folder is not None
+        try:
+            self.pipeline.mapper.map.save(self.state.folder / CHECKPOINT_NAME)
+        except OSError as exc:  # a full disk must not stop the run; the recording goes on
+            logger.warning("map checkpoint failed: %s", exc)
 
     def _panel(self) -> dict[str, str]:
         p, st = self.pipeline, self.state
@@ -270,9 +286,16 @@ class Daemon:
             self.viewer.tick()
 
     async def _flusher(self) -> None:
+        every = self.cfg.record.checkpoint_s
+        next_checkpoint = time.monotonic() + every
         while True:
             await asyncio.sleep(FLUSH_S)
             self.recorder.flush()
+            if every > 0 and time.monotonic() >= next_checkpoint:
+                next_checkpoint += every
+                # Queued behind the samples released so far, all of them recorded and flushed
+                # just now: the checkpoint never holds a beam the recording lacks.
+                self._command("checkpoint", None)
 
     # ---------------------------------------------------------------- run
     async def run(self, duration_s: float | None = None, stop: asyncio.Event | None = None,

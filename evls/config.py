@@ -197,6 +197,7 @@ class RecordConfig(_Section):
 
     enabled: bool = True
     dir: str = "dives"
+    checkpoint_s: Annotated[float, Field(ge=0, le=3600)] = 5.0
 
 
 class Config(_Section):

@@ -63,6 +63,7 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
     finally:
         writer.close()
     products = pipeline.write_outputs(out)
+    pipeline.mapper.map.save(out / "map.npz")  # the map itself, as a live run checkpoints it
     wall = time.perf_counter() - t_wall0
     summary = pipeline.summary()
     summary["outputs"] = products

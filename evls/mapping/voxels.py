@@ -20,19 +20,25 @@ the scan draws surfaces as lines of points a few cm apart, a spurious echo in mi
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Final
 
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-__all__ = ["BYTES_PER_VOXEL", "SpeckleSettings", "TankBounds", "VoxelCloud", "VoxelMap"]
+__all__ = ["BYTES_PER_VOXEL", "CHECKPOINT_FORMAT", "SpeckleSettings", "TankBounds", "VoxelCloud",
+           "VoxelMap"]
 
 FloatArray = npt.NDArray[np.float64]
 
 #: Memory per stored voxel: int64 key, uint32 hits, 3 float32 offset sums, float32 intensity sum.
 BYTES_PER_VOXEL: Final = 8 + 4 + 12 + 4
+
+#: Written into every checkpoint; :meth:`VoxelMap.load` refuses any other.
+CHECKPOINT_FORMAT: Final = "evls-voxel-map-1"
 
 
 @dataclass(frozen=True)
@@ -294,6 +300,86 @@ class VoxelMap:
         dist = np.asarray(dist).reshape(-1, k)
         keep[weak] = np.isfinite(dist[:, -1])
         return keep
+
+    # ------------------------------------------------------------------ checkpoint
+    def save(self, path: Path | str) -> int:
+        """Write the map to ``path`` (``.npz``) atomically: a crash leaves the old file or the
+        new one, never half of one.
+
+        The staged points are saved as they are, not merged first: merging changes the order of
+        the float32 sums, and a live run's map must stay bit-identical to its replay's.
+
+        Args:
+            path: The checkpoint file (its folder must exist).
+
+        Returns:
+            Bytes written.
+        """
+        path = Path(path)
+        stage = self._stage
+        b = self.bounds
+        arrays = {
+            "format": np.array(CHECKPOINT_FORMAT),
+            "voxel_m": np.array(self.voxel_m),
+            "bounds": np.array([b.radius_m, b.depth_m, b.center_xy[0], b.center_xy[1],
+                                b.margin_m]),
+            "max_voxels": np.array(self.max_voxels),
+            "counts": np.array([self.points_in, self.points_outside, self.points_capped]),
+            "keys": self._keys, "hits": self._hits, "off": self._off, "isum": self._isum,
+            "stage_keys": np.concatenate([x[0] for x in stage]) if stage else np.zeros(0,
+                                                                                    np.int64),
+            "stage_off": np.concatenate([x[1] for x in stage]) if stage else np.zeros(
+                (0, 3), np.float32),
+            "stage_i": np.concatenate([x[2] for x in stage]) if stage else np.zeros(
+                0, np.float32),
+        }
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())  # on disk before it takes the name: a power cut is a crash too
+            size = f.tell()
+        os.replace(tmp, path)
+        return size
+
+    @classmethod
+    def load(cls, path: Path | str) -> VoxelMap:
+        """Read a map written by :meth:`save`.
+
+        Args:
+            path: The checkpoint file.
+
+        Returns:
+            The map, as it was when saved (staged points merged).
+
+        Raises:
+            ValueError: If the file is not a readable EVLS map checkpoint (names the file).
+        """
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["format"]) != CHECKPOINT_FORMAT:
+                    raise ValueError(f"format {str(z['format'])!r}")
+                d = {k: z[k] for k in z.files}
+        except (OSError, KeyError, ValueError, EOFError) as exc:
+            raise ValueError(f"{path}: not an EVLS map checkpoint ({exc})") from None
+        r, depth, cx, cy, margin = (float(v) for v in d["bounds"])
+        m = cls(float(d["voxel_m"]), TankBounds(r, depth, (cx, cy), margin),
+                int(d["max_voxels"]))
+        keys, hits = d["keys"].astype(np.int64), d["hits"].astype(np.uint32)
+        off, isum = d["off"].astype(np.float32), d["isum"].astype(np.float32)
+        n = len(keys)
+        if not (len(hits) == len(off) == len(isum) == n and off.shape == (n, 3)
+                and (n < 2 or bool(np.all(np.diff(keys) > 0)))):
+            raise ValueError(f"{path}: not an EVLS map checkpoint (inconsistent voxel arrays)")
+        m._keys, m._hits, m._off, m._isum = keys, hits, off, isum
+        m.points_in, m.points_outside, m.points_capped = (int(v) for v in d["counts"])
+        if len(d["stage_keys"]):
+            m._stage.append((d["stage_keys"].astype(np.int64), d["stage_off"].astype(np.float32),
+                             d["stage_i"].astype(np.float32)))
+            m._staged = len(d["stage_keys"])
+            m.flush()
+        return m
 
     def stats(self) -> dict[str, int | float]:
         """Counters for ``summary.json``."""
