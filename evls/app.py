@@ -32,7 +32,7 @@ from evls import __version__
 from evls.calibration import load_calibration
 from evls.config import Config
 from evls.fusion import Pose
-from evls.outputs import PosesWriter, write_json_atomic
+from evls.outputs import PosesWriter, UnsafePathError, safe_output_path, write_json_atomic
 from evls.pipeline import Pipeline
 from evls.record import Recorder, new_dive_folder
 from evls.samples import Chunk, Frame, Line, Sample
@@ -205,7 +205,7 @@ class Daemon:
         cfg = self.cfg
         self.viewer = Viewer(cfg.viewer, tank_radius_m=cfg.tank.radius_m,
                              tank_depth_m=cfg.tank.depth_m, loop=loop,
-                             threshold=cfg.map.threshold)
+                             threshold=cfg.map.threshold, token=cfg.web.token)
         self.state.viewer_url = self.viewer.url
         viewer = self.viewer
         self.pipeline.mapper.on_points = lambda xyz, i: loop.call_soon_threadsafe(
@@ -232,8 +232,14 @@ class Daemon:
             self._checkpoint()
         elif what == "export":
             assert self.state.folder is not None
-            n = mapper.write_ply(self.state.folder / "cloud.ply")
-            logger.info("exported %d points to %s", n, self.state.folder / "cloud.ply")
+            try:  # a name from a client stays inside the recording folder
+                path = safe_output_path(self.state.folder, arg or "cloud.ply", (".ply",))
+            except UnsafePathError as exc:
+                logger.warning("export refused: %s", exc)
+                return
+            path.parent.mkdir(parents=True, exist_ok=True)
+            n = mapper.write_ply(path)
+            logger.info("exported %d points to %s", n, path)
 
     def _checkpoint(self) -> None:
         """Save the map (atomically) beside the recording: after a crash it reloads with

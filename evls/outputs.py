@@ -63,3 +63,39 @@ def read_poses_csv(path: Path) -> list[Pose]:
         else:
             out.append(Pose(float(f[0]), *(float(v) for v in f[1:7]), f[7]))  # type: ignore[arg-type]
     return out
+
+
+class UnsafePathError(ValueError):
+    """An output file name that would land outside the output folder."""
+
+
+def safe_output_path(folder: Path | str, name: str, suffixes: tuple[str, ...] = ()) -> Path:
+    """Where an output named by a user (a viewer control, a web request) may be written.
+
+    The name is taken relative to ``folder`` and must stay inside it once every ``..`` and
+    symlink is resolved: absolute paths, ``..`` that climbs out, a symlink pointing elsewhere,
+    empty names, NUL bytes and names that are the folder itself are refused.
+
+    Args:
+        folder: The run's output folder.
+        name: The requested file name, e.g. ``"cloud.ply"`` or ``"exports/map-2.ply"``.
+        suffixes: Allowed file suffixes (e.g. ``(".ply",)``); empty allows any.
+
+    Returns:
+        The resolved path, inside ``folder``.
+
+    Raises:
+        UnsafePathError: One line naming the refused name and why.
+    """
+    root = Path(folder).resolve()
+    if not name or "\0" in name:
+        raise UnsafePathError(f"output name {name!r}: empty or not a file name")
+    rel = Path(name)
+    if rel.is_absolute() or rel.drive:
+        raise UnsafePathError(f"output name {name!r}: must be relative to the output folder")
+    target = (root / rel).resolve()
+    if target == root or not target.is_relative_to(root):
+        raise UnsafePathError(f"output name {name!r}: leaves the output folder {root}")
+    if suffixes and target.suffix.lower() not in suffixes:
+        raise UnsafePathError(f"output name {name!r}: must end in {' or '.join(suffixes)}")
+    return target

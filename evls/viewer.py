@@ -33,7 +33,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
 import inspect
+import ipaddress
 import logging
 import math
 import os
@@ -71,6 +73,11 @@ CONTROLS: Final[dict[str, str]] = {
     "export_ply": "button: callback()",
     "colour_by": "dropdown 'height' | 'intensity': callback(mode: str)",
 }
+
+#: Controls that change the run's state (the map, what is written): from a viewer bound to a
+#: non-loopback address they act only for a client that typed the ``[web] token``.
+STATE_CHANGING: Final = frozenset({"pause_map", "clear_map", "threshold", "export_ply"})
+TOKEN_LABEL: Final = "Operator token"
 
 # Vehicle geometry (INTERFACES.md §2 defaults: the AVEXIS, 300 mm long, 152 mm diameter).
 BODY_DIMENSIONS_M: Final = (0.30, 0.152, 0.152)
@@ -194,6 +201,11 @@ class Viewer:
         trail_step_m: A new trail position is kept once the vehicle has moved this far.
         point_size_m: Size of a cloud point, m (about the mapper's voxel size).
         threshold: Initial value of the threshold control (0–255).
+        token: The operator token (``[web] token``). When ``cfg.host`` is not a loopback
+            address, every client gets its own "Operator token" field, and the
+            :data:`STATE_CHANGING` controls act only for a client whose field holds this token
+            (an empty token disables them there); others are refused, counted in
+            :attr:`refused` and put back. The field is per client, never shared with the others.
 
     Raises:
         ViewerError: No loop to run callbacks on, or the port is taken.
@@ -204,7 +216,7 @@ class Viewer:
                  links: Mapping[str, str] | None = None, max_points: int = 5_000_000,
                  chunk_points: int = 50_000, trail_length: int = 600,
                  trail_step_m: float = 0.02, point_size_m: float = 0.03,
-                 threshold: float = 60.0) -> None:
+                 threshold: float = 60.0, token: str = "") -> None:
         if loop is None:
             try:
                 loop = asyncio.get_running_loop()
@@ -242,6 +254,19 @@ class Viewer:
 
         self._callbacks: dict[str, list[ControlCallback]] = {name: [] for name in CONTROLS}
         self._tasks: set[asyncio.Task[Any]] = set()
+        self.token_required: bool = not _is_loopback(cfg.host)
+        """Whether state-changing controls need the operator token (a non-loopback bind)."""
+        self.refused = 0
+        """State-changing control events refused for want of the token."""
+        self._token = token
+        self._client_tokens: dict[int, str] = {}  # client id → what its token field holds
+        if self.token_required:
+            if not token:
+                log.warning("viewer bound to %s, and [web] token is empty: the map controls "
+                            "are disabled (set a token to enable them)", cfg.host)
+            self._server.on_client_connect(self._add_token_field)
+            self._server.on_client_disconnect(
+                lambda client: self._client_tokens.pop(client.client_id, None))
 
         # Pending state, flushed by tick().
         self._pose: Pose | None = None
@@ -597,6 +622,24 @@ class Viewer:
 
     # ------------------------------------------------------------------ callbacks
 
+    async def _add_token_field(self, client: viser.ClientHandle) -> None:
+        """Give a new client its own token field (async: runs inline on viser's loop)."""
+        field = client.gui.add_text(TOKEN_LABEL, "", hint="the [web] token: needed for the "
+                                    "map controls from another machine")
+        client_id = client.client_id
+
+        async def typed(event: Any) -> None:
+            self._client_tokens[client_id] = str(event.target.value)
+
+        field.on_update(typed)
+
+    def _authorised(self, client_id: int | None) -> bool:
+        """Whether a control event from this client may change state."""
+        if not self.token_required:
+            return True
+        given = self._client_tokens.get(client_id, "") if client_id is not None else ""
+        return bool(self._token) and hmac.compare_digest(given.encode(), self._token.encode())
+
     def _forwarder(self, name: str, *, with_value: bool) -> Callable[[Any], Awaitable[None]]:
         """A viser callback that hands the event to our loop.
 
@@ -605,10 +648,27 @@ class Viewer:
         stops). It only schedules; the work runs on our loop.
         """
 
+        shown: list[Any] = [self._inputs[name].value] if with_value else []
+
         async def forward(event: Any) -> None:
-            if event.client_id is None:
-                return  # our own set_control(); nobody clicked
+            if event.client_id is None:  # our own set_control() (or a put-back): nobody clicked
+                if with_value:
+                    shown[0] = event.target.value
+                return
+            if name in STATE_CHANGING and not self._authorised(event.client_id):
+                self.refused += 1
+                log.warning("viewer: %s refused: client %s has not given the operator token",
+                            name, event.client_id)
+                if with_value:
+                    event.target.value = shown[0]  # put the control back, for every client
+                with contextlib.suppress(Exception):  # a notice is a courtesy, not a must
+                    event.client.add_notification(
+                        "Refused", f"Type the operator token to use '{name}'.",
+                        color="red", auto_close_seconds=5.0)
+                return
             value = event.target.value if with_value else None
+            if with_value:
+                shown[0] = value
             # A closed loop means the daemon is gone: nobody left to tell.
             with contextlib.suppress(RuntimeError):
                 self._loop.call_soon_threadsafe(self._dispatch, name, value, with_value)
@@ -811,6 +871,17 @@ def _url_host(host: str) -> str:
 
 def _md_escape(text: str) -> str:
     return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def _is_loopback(host: str) -> bool:
+    """Whether a bind address is reachable from this machine only (``127.0.0.0/8``, ``::1``,
+    ``localhost``); ``""``/``0.0.0.0``/``::`` (every interface) and names are not."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
 
 
 def _requested_port(port: int) -> int:
