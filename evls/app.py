@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import heapq
 import logging
+import math
 import queue
 import signal
 import threading
@@ -251,14 +252,25 @@ class Daemon:
         except OSError as exc:  # a full disk must not stop the run; the recording goes on
             logger.warning("map checkpoint failed: %s", exc)
 
+    def camera_fault(self) -> str | None:
+        """The camera's status when it is not delivering frames (stalled, reconnecting, ended),
+        else None: no frame means no fix, whatever the last pose said."""
+        cam = self.state.sources.get("camera")
+        if cam is None:
+            return None
+        status = cam.status
+        return None if status in ("connected", "playing", "starting") else status
+
     def _panel(self) -> dict[str, str]:
         p, st = self.pipeline, self.state
         pose = st.last_pose
         c = p.counters
         lat = sorted(st.latency_ms[-300:])
         src = st.sources
+        fault = self.camera_fault()
         out = {
-            "fix": "calibrating" if p.fusion is None else (pose.status if pose else "–"),
+            "fix": "calibrating" if p.fusion is None else f"lost (camera {fault})" if fault
+            else (pose.status if pose else "–"),
             "frames": str(c.frames),
             "latency (ms)": f"{lat[len(lat) // 2]:.0f} / p99 {lat[int(len(lat) * .99)]:.0f}"
             if lat else "–",
@@ -284,6 +296,10 @@ class Daemon:
                 self.viewer.set_markers([m for m in p.refined_markers if m.pixel is not None])
                 self.viewer.set_camera(p.fit.camera)
                 shown_markers = True
+            pose = self.state.last_pose
+            if self.camera_fault() and pose is not None and pose.status != "lost":
+                # Show the vehicle as lost while no frames come (poses.csv has no rows then).
+                self._show(Pose(pose.t, *(math.nan,) * 6, "lost"), None)  # type: ignore[arg-type]
             self.viewer.set_status(self._panel())
             thumb = self._thumb
             if thumb is not None:

@@ -1,0 +1,174 @@
+"""Camera faults (issue 7, item 3) over a real network camera stream (HTTP MJPEG on 127.0.0.1,
+read by OpenCV): a stall, black frames, a camera that disappears and comes back — status shown,
+fixes marked ``lost``, recovery when frames return."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evls.app import Daemon
+from evls.config import Config
+from evls.demo import demo_config
+from evls.outputs import read_poses_csv
+from evls.samples import Frame
+from evls.sim.emulate import DiveEmulator, Endpoints
+from evls.sim.mjpeg_camera import MjpegCamera
+from evls.sources.camera import LiveCamera
+from evls.video import encode_jpeg
+
+pytestmark = pytest.mark.timeout(120)
+
+
+async def _until(pred: Callable[[], bool], timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        await asyncio.sleep(0.01)
+
+
+def _grey_frames(n: int) -> tuple[list[bytes], list[float]]:
+    frames = [encode_jpeg(np.full((48, 64, 3), 40 + (k * 5) % 200, np.uint8)) for k in range(n)]
+    return frames, [k / 30 for k in range(n)]
+
+
+async def test_live_camera_through_a_stall_black_frames_and_a_disappearance() -> None:
+    server = MjpegCamera(*_grey_frames(60), loop=True)
+    await server.start()
+    cam = LiveCamera(server.url, stall_s=0.4, reconnect_max_s=0.5)
+    seen: list[Frame] = []
+    statuses: set[str] = set()
+
+    async def consume() -> None:
+        async for frame in cam:
+            seen.append(frame)
+
+    try:
+        async with cam:
+            task = asyncio.create_task(consume())
+            await _until(lambda: len(seen) >= 10)
+            assert cam.status == "connected"
+
+            # A stall: the status says so while it lasts, and it is counted when it ends.
+            server.paused = True
+            await _until(lambda: cam.status.startswith("stalled"))
+            statuses.add(cam.status.split(":")[0])
+            n = len(seen)
+            server.paused = False
+            await _until(lambda: len(seen) >= n + 5)
+            assert cam.status == "connected" and cam.counters["stalls"] == 1
+
+            # Black frames still arrive (they are frames); they are black.
+            server.black = True
+            await _until(lambda: float(seen[-1].image.mean()) < 1.0)
+            server.black = False
+            await _until(lambda: float(seen[-1].image.mean()) > 30.0)
+
+            # The camera disappears: reconnecting, with backoff, until it is back.
+            await server.unplug()
+            await _until(lambda: cam.status.startswith("reconnecting"))
+            statuses.add("reconnecting")
+            await _until(lambda: cam.counters["open_failures"] >= 2)
+            n = len(seen)
+            await server.replug()
+            back = time.monotonic()
+            await _until(lambda: len(seen) >= n + 5)
+            recovered_s = time.monotonic() - back
+            counters = dict(cam.counters)
+            task.cancel()
+    finally:
+        await server.stop()
+    assert statuses == {"stalled", "reconnecting"}
+    assert counters["read_failures"] >= 1 and counters["reconnects"] >= 1
+    assert [f.index for f in seen] == sorted(f.index for f in seen)  # in order across reopens
+    print(f"\ncamera: frames again {recovered_s * 1000:.0f} ms after the stream returned")
+
+
+# ------------------------------------------------------------------ through the whole daemon
+
+
+@pytest.fixture(scope="module")
+def dive16(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("dive16") / "d"
+    r = subprocess.run([sys.executable, "-m", "evls", "simulate", "--out", str(out),
+                        "--scenario", "clean", "--seed", "9", "--duration", "16", "--size",
+                        "640x360"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _config(dive: Path, ep: Endpoints, camera_url: str, rec: Path) -> Config:
+    data = demo_config(dive, ep).model_dump()
+    data["camera"] = {"source": "live", "device": camera_url, "fps": 15.0}
+    data["record"]["dir"] = str(rec)
+    data["calibration"].update({"refine_frames": 6, "refine_every": 2})
+    data["viewer"]["enabled"] = False
+    return Config.model_validate(data)
+
+
+async def test_the_daemon_marks_fixes_lost_while_the_camera_fails_and_recovers(
+        dive16: Path, tmp_path: Path) -> None:
+    emulator = DiveEmulator(dive16, sonar_port=0, loop=True)
+    got: asyncio.Future[Endpoints] = asyncio.get_running_loop().create_future()
+    stop_emu, start = asyncio.Event(), asyncio.Event()
+    emu = asyncio.create_task(emulator.run(got.set_result, stop_emu, start))
+    ep = await asyncio.wait_for(got, 10)
+    camera = MjpegCamera.from_dive(dive16, loop=True)
+    await camera.listen()
+    daemon = Daemon(_config(dive16, ep, camera.url, tmp_path / "rec"))
+    stop = asyncio.Event()
+    panel: dict[str, str] = {}
+
+    def ok_lately() -> bool:
+        p = daemon.state.last_pose
+        return p is not None and p.status == "ok" and daemon.camera_fault() is None
+
+    async def script() -> None:
+        await _until(lambda: daemon.state.sources.get("camera") is not None)
+        await camera.start()  # the camera's clock starts with the dive's
+        start.set()
+        await _until(ok_lately, 30)
+        camera.black = True  # 3 s of black frames: predicted, then lost
+        await asyncio.sleep(3.0)
+        camera.black = False
+        await _until(ok_lately)
+        camera.paused = True  # a stall: no frames, no rows; the panel says lost
+        await _until(lambda: (daemon.camera_fault() or "").startswith("stalled"))
+        panel.update(daemon._panel())
+        camera.paused = False
+        await _until(ok_lately)
+        await camera.unplug()  # the camera disappears for a while
+        await _until(lambda: (daemon.camera_fault() or "").startswith("reconnecting"))
+        panel["unplugged"] = daemon._panel()["fix"]
+        await asyncio.sleep(1.0)
+        await camera.replug()
+        await _until(ok_lately)
+        stop.set()
+
+    task = asyncio.create_task(script())
+    try:
+        summary = await daemon.run(stop=stop)
+        await task
+    finally:
+        task.cancel()
+        await camera.stop()
+        stop_emu.set()
+        await emu
+    assert panel["fix"].startswith("lost (camera stalled")
+    assert panel["unplugged"].startswith("lost (camera reconnecting")
+    cam = summary["sources"]["camera"]
+    assert cam["stalls"] >= 1 and cam["reconnects"] >= 1
+    statuses = [p.status for p in read_poses_csv(Path(summary["recording"]) / "poses.csv")]
+    # ok, then through the black spell predicted and lost, then ok again.
+    first_ok = statuses.index("ok")
+    lost = statuses.index("lost", first_ok)
+    assert statuses[lost - 1] == "predicted"
+    assert "ok" in statuses[lost:]
+    assert statuses[-1] == "ok"
