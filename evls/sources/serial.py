@@ -60,22 +60,28 @@ _PTY_DIR = "/dev/pts/"
 
 @dataclass(frozen=True)
 class _DeviceName:
-    """What a device path names at one moment: where it resolves, and the link itself."""
+    """What a device path names at one moment: where it resolves, the link, and the node."""
 
     real: str  # the path with every symlink resolved
     link_id: tuple[int, int] | None  # (st_dev, st_ino) of the symlink, None if not a symlink
+    # (st_rdev, st_ctime_ns) of the device node, None if absent. A pty keeps its ctime while
+    # it lives (I/O moves only mtime/atime); a recycled number is a new node with a new ctime.
+    node: tuple[int, int] | None
 
     @classmethod
     def of(cls, device: str) -> _DeviceName | None:
         """The name as it is now, or None if ``device`` is not a filesystem path (a URL)."""
         if "://" in device:
             return None
-        link_id = None
+        link_id = node = None
         with contextlib.suppress(OSError):
             st = os.lstat(device)
             if stat.S_ISLNK(st.st_mode):
                 link_id = (st.st_dev, st.st_ino)
-        return cls(os.path.realpath(device), link_id)
+        with contextlib.suppress(OSError):
+            st = os.stat(device)
+            node = (st.st_rdev, st.st_ctime_ns)
+        return cls(os.path.realpath(device), link_id, node)
 
     @property
     def is_pty(self) -> bool:
@@ -131,8 +137,10 @@ class LiveSerial(ThreadedSource[Line]):
         if lost is None:
             return None
         now = _DeviceName.of(self.device)
-        if now is None or now != lost:
+        if now is None or (now.real, now.link_id) != (lost.real, lost.link_id):
             return None  # re-pointed (a new link) or resolving elsewhere: a new device
+        if now.node is None or now.node == lost.node:
+            return None  # gone (the open fails), or the very same pty still there (a glitch)
         return (f"{lost.real} was a pty that closed; the kernel gives its number to other "
                 f"programs, so it is not reopened — give [serial] device as a stable link")
 
