@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import heapq
 import logging
+import math
 import queue
 import signal
 import threading
@@ -32,7 +33,7 @@ from evls import __version__
 from evls.calibration import load_calibration
 from evls.config import Config
 from evls.fusion import Pose
-from evls.outputs import PosesWriter, write_json_atomic
+from evls.outputs import PosesWriter, UnsafePathError, safe_output_path, write_json_atomic
 from evls.pipeline import Pipeline
 from evls.record import Recorder, new_dive_folder
 from evls.samples import Chunk, Frame, Line, Sample
@@ -49,6 +50,8 @@ bit replay holds unless a stream's delivery stalls longer than this (a starved r
 then the samples of that second may be fused in another order than their stamps give."""
 FLUSH_S = 0.5
 """The recorder flushes this often (s): a crash loses at most this much."""
+CHECKPOINT_NAME = "map.npz"
+"""The map checkpoint in the recording folder (``[record] checkpoint_s``)."""
 
 _KIND = {Frame: 0, Line: 1, Chunk: 2}  # the replay's tie-break order
 
@@ -159,6 +162,8 @@ class Daemon:
                 self._thumb = draw_detections(s.image, self.pipeline.last_detections)
         for pose in self.pipeline.finish():
             self._emit(pose)
+        if self.cfg.record.checkpoint_s > 0:
+            self._checkpoint()
 
     def _emit(self, pose: Pose) -> None:
         """An exact pose (fused with the serial samples around its time): into poses.csv."""
@@ -201,7 +206,7 @@ class Daemon:
         cfg = self.cfg
         self.viewer = Viewer(cfg.viewer, tank_radius_m=cfg.tank.radius_m,
                              tank_depth_m=cfg.tank.depth_m, loop=loop,
-                             threshold=cfg.map.threshold)
+                             threshold=cfg.map.threshold, token=cfg.web.token)
         self.state.viewer_url = self.viewer.url
         viewer = self.viewer
         self.pipeline.mapper.on_points = lambda xyz, i: loop.call_soon_threadsafe(
@@ -224,10 +229,37 @@ class Daemon:
             mapper.clear()
             if self.viewer is not None:
                 self.loop.call_soon_threadsafe(self.viewer.clear_points)
+        elif what == "checkpoint":
+            self._checkpoint()
         elif what == "export":
             assert self.state.folder is not None
-            n = mapper.write_ply(self.state.folder / "cloud.ply")
-            logger.info("exported %d points to %s", n, self.state.folder / "cloud.ply")
+            try:  # a name from a client stays inside the recording folder
+                path = safe_output_path(self.state.folder, arg or "cloud.ply", (".ply",))
+            except UnsafePathError as exc:
+                logger.warning("export refused: %s", exc)
+                return
+            path.parent.mkdir(parents=True, exist_ok=True)
+            n = mapper.write_ply(path)
+            logger.info("exported %d points to %s", n, path)
+
+    def _checkpoint(self) -> None:
+        """Save the map (atomically) beside the recording: after a crash it reloads with
+        :meth:`evls.mapping.voxels.VoxelMap.load`. On the pipeline thread, like every map
+        access."""
+        assert self.state.folder is not None
+        try:
+            self.pipeline.mapper.map.save(self.state.folder / CHECKPOINT_NAME)
+        except OSError as exc:  # a full disk must not stop the run; the recording goes on
+            logger.warning("map checkpoint failed: %s", exc)
+
+    def camera_fault(self) -> str | None:
+        """The camera's status when it is not delivering frames (stalled, reconnecting, ended),
+        else None: no frame means no fix, whatever the last pose said."""
+        cam = self.state.sources.get("camera")
+        if cam is None:
+            return None
+        status = cam.status
+        return None if status in ("connected", "playing", "starting") else status
 
     def _panel(self) -> dict[str, str]:
         p, st = self.pipeline, self.state
@@ -235,8 +267,10 @@ class Daemon:
         c = p.counters
         lat = sorted(st.latency_ms[-300:])
         src = st.sources
+        fault = self.camera_fault()
         out = {
-            "fix": "calibrating" if p.fusion is None else (pose.status if pose else "–"),
+            "fix": "calibrating" if p.fusion is None else f"lost (camera {fault})" if fault
+            else (pose.status if pose else "–"),
             "frames": str(c.frames),
             "latency (ms)": f"{lat[len(lat) // 2]:.0f} / p99 {lat[int(len(lat) * .99)]:.0f}"
             if lat else "–",
@@ -262,6 +296,10 @@ class Daemon:
                 self.viewer.set_markers([m for m in p.refined_markers if m.pixel is not None])
                 self.viewer.set_camera(p.fit.camera)
                 shown_markers = True
+            pose = self.state.last_pose
+            if self.camera_fault() and pose is not None and pose.status != "lost":
+                # Show the vehicle as lost while no frames come (poses.csv has no rows then).
+                self._show(Pose(pose.t, *(math.nan,) * 6, "lost"), None)  # type: ignore[arg-type]
             self.viewer.set_status(self._panel())
             thumb = self._thumb
             if thumb is not None:
@@ -270,9 +308,16 @@ class Daemon:
             self.viewer.tick()
 
     async def _flusher(self) -> None:
+        every = self.cfg.record.checkpoint_s
+        next_checkpoint = time.monotonic() + every
         while True:
             await asyncio.sleep(FLUSH_S)
             self.recorder.flush()
+            if every > 0 and time.monotonic() >= next_checkpoint:
+                next_checkpoint += every
+                # Queued behind the samples released so far, all of them recorded and flushed
+                # just now: the checkpoint never holds a beam the recording lacks.
+                self._command("checkpoint", None)
 
     # ---------------------------------------------------------------- run
     async def run(self, duration_s: float | None = None, stop: asyncio.Event | None = None,
