@@ -327,6 +327,33 @@ def _footprint(xy: FloatArray) -> tuple[tuple[float, float], float, float, float
     return (float(cx), float(cy)), float(max(w, h)), float(min(w, h)), angle, corners
 
 
+FLAT_TRIM = 0.01
+"""Share of a flat top's points left out at each side of its footprint: a beam whose axis
+passes a top edge by a few beam widths still returns from the edge (its cone's tail), and puts
+the point outside it — 20–40 mm at 0.7 m range."""
+
+
+def _trimmed_footprint(xy: FloatArray, trim: float
+                       ) -> tuple[tuple[float, float], float, float, float, FloatArray]:
+    """As :func:`_footprint`, each side set ``int(trim × N)`` points in from the extreme point
+    along the minimum-area rectangle's axes (the rectangle itself for fewer than 1/trim)."""
+    rect = _footprint(xy)
+    k = int(trim * len(xy))  # points dropped at each side: none on a sparse object
+    if k == 0:
+        return rect
+    angle = rect[3]
+    a = math.radians(angle)
+    ax, ay = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+    (s0, s1), (t0, t1) = (np.sort(xy @ e)[[k, -1 - k]] for e in (ax, ay))
+    centre = 0.5 * (s0 + s1) * ax + 0.5 * (t0 + t1) * ay
+    corners = np.array([s0 * ax + t0 * ay, s1 * ax + t0 * ay, s1 * ax + t1 * ay,
+                        s0 * ax + t1 * ay])
+    length, width = float(s1 - s0), float(t1 - t0)
+    if width > length:
+        length, width, angle = width, length, (angle + 90.0) % 180.0
+    return (float(centre[0]), float(centre[1])), length, width, angle, corners
+
+
 def find_debris(xyz: npt.ArrayLike, bounds: TankBounds | None = None,
                 settings: DebrisSettings | None = None, floor_z: float | None = None,
                 intensity: npt.ArrayLike | None = None) -> DebrisReport:
@@ -505,7 +532,7 @@ def _fit_flat(xy: FloatArray, h: FloatArray, upper: npt.NDArray[np.bool_],
     k = int(np.argmax(np.convolve(hist, np.ones(3), mode="same")))
     mode = 0.5 * (edges[k] + edges[k + 1])
     level = float(np.median(hu[np.abs(hu - mode) <= 0.015]))
-    centre, length, width, angle, corners = _footprint(xy[solid])
+    centre, length, width, angle, corners = _trimmed_footprint(xy[solid], FLAT_TRIM)
 
     def surface(gx: FloatArray, gy: FloatArray) -> FloatArray:
         return np.where(_in_convex(corners, gx, gy), level, 0.0)
