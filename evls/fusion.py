@@ -84,6 +84,8 @@ class FusionSettings:
     predict_s: float = 0.6  # how long to bridge a gap in the fixes before "lost": with no LED
     # at all the constant-velocity guess drifts ~10 cm in 1 s when the vehicle starts or stops
     offset_window_s: float = 120.0  # window of the yaw-offset line fit
+    offset_outlier_rad: float = math.radians(3.0)  # a sample this far off the line is dropped
+    attitude_gap_s: float = 0.1  # the offset learns only where IMU samples are this close
     history_s: float = 30.0  # how far back pose_at(t) can interpolate
     depth_window_s: float = 0.25  # half-width of the depth line fit
     depth_stale_s: float = 0.3  # no depth reading for this long: the pose is "predicted"
@@ -107,6 +109,19 @@ class _Series:
         while self.t and self.t[0] < t - self.keep_s:
             self.t.popleft()
             self.v.popleft()
+
+    def gap(self, t: float) -> float:
+        """How far (s) the value at t is from a sample: the span of the two samples around t
+        (interpolated across it), or the distance to the nearest end (held); ∞ when empty."""
+        if not self.t:
+            return math.inf
+        times = self.t
+        if t <= times[0]:
+            return times[0] - t
+        if t >= times[-1]:
+            return t - times[-1]
+        i = bisect.bisect_right(times, t)
+        return times[i] - times[i - 1]
 
     def at(self, t: float) -> tuple[float, ...] | None:
         """Linear interpolation (held at the ends); None when empty."""
@@ -133,6 +148,7 @@ class FusionCounters:
     fixes_both: int = 0
     fixes_one: int = 0
     fixes_rejected: int = 0
+    offset_outliers: int = 0
 
 
 @dataclass
@@ -251,7 +267,10 @@ class Fusion:
                 self.counters.fixes_rejected += 1
                 return False
             self._last_vision_yaw = yaw
-            if imu_yaw is not None:
+            # Learn the IMU's yaw offset only from an attitude measured at the frame's time:
+            # across a silence of the serial line the interpolated (or held) IMU yaw is
+            # minutes-of-turn stale, and a few such pairs bend the offset line for a minute.
+            if imu_yaw is not None and self._att.gap(t) <= self.s.attitude_gap_s:
                 self._learn_offset(t, float(wrap_angle(yaw - imu_yaw)))
             self._update(t, x, y, self._yaw_at(t, imu_yaw, yaw), "both")
             self.counters.fixes_both += 1
@@ -287,6 +306,9 @@ class Fusion:
             pred = self.yaw_offset_at(t)
             assert pred is not None
             sample = pred + float(wrap_angle(sample - pred))
+            if len(q) >= 30 and abs(sample - pred) > self.s.offset_outlier_rad:
+                self.counters.offset_outliers += 1
+                return  # a wrong vision yaw (a mismatched pair) must not bend the line
         elif q:
             sample = q[-1][1] + float(wrap_angle(sample - q[-1][1]))
         q.append((t, sample))

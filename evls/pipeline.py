@@ -329,6 +329,7 @@ class Pipeline:
                 "fixes_both_leds": f.fixes_both,
                 "fixes_one_led": f.fixes_one,
                 "fixes_rejected": f.fixes_rejected,
+                "yaw_offset_outliers": f.offset_outliers,
                 "yaw_offset_deg": None if self.fusion.yaw_offset_at(self._latest_t) is None
                 else math.degrees(self.fusion.yaw_offset_at(self._latest_t) or 0.0),
             }
