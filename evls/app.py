@@ -7,6 +7,19 @@ recording's clock starts at 0 and rounded to the microsecond the files keep, and
 to the pipeline in time order (stream order breaking ties, exactly as the replay merges them):
 so the recording replays to the same poses, bit for bit.
 
+**The reorder buffer** releases a sample once no other stream can still deliver one stamped
+before it: each stream's *watermark* is its newest stamp, or, with nothing of it queued, its
+source's :attr:`~evls.sources.base.Source.horizon` (a quiet serial line says every 10 ms that
+nothing came; the sonar client stamps on this loop, so its horizon is now). A frame therefore
+waits for at most one serial heartbeat, not for the serial line to speak again — which it does
+not do for seconds when the vehicle's sensor drops out. Only a stream that reports no horizon
+and has been silent for :data:`QUIET_S` is skipped by time (see its caveat).
+
+**Latency** (``frame_to_pose_ms`` in ``summary.json``, the panel) runs from a frame's stamp
+(taken by the camera reader right after the read) to its quick pose being handed to the viewer's
+server on this loop (or, headless, leaving the pipeline). Frames read while the markers were
+still being refined at start-up are left out: they measure the start-up, not the latency.
+
 Shutdown (Ctrl-C, SIGTERM, ``duration_s``, or the ``stop`` event): the sources are closed, the
 buffer drained, the last frames fused, and ``summary.json`` written; no thread is left behind.
 """
@@ -44,9 +57,11 @@ from evls.vision.draw import draw_detections
 logger = logging.getLogger(__name__)
 
 QUIET_S = 1.0
-"""A stream that has delivered nothing for this long (s) no longer holds the others back. Bit-for-
-bit replay holds unless a stream's delivery stalls longer than this (a starved reader thread):
-then the samples of that second may be fused in another order than their stamps give."""
+"""A stream that has delivered nothing and reported no horizon for this long (s) no longer holds
+the others back (a live camera stuck in a read). Bit-for-bit replay holds unless such a stream
+then delivers a sample stamped before the others' released ones (a reader starved that long)."""
+QUIET_CHECK_S = 0.05
+"""How often the quiet rule is looked at (s); everything else releases on arrival."""
 FLUSH_S = 0.5
 """The recorder flushes this often (s): a crash loses at most this much."""
 
@@ -78,19 +93,22 @@ class Daemon:
         self._heap: list[tuple[float, int, int, Sample, float]] = []
         self._seq = 0
         self._t0: float | None = None
-        self._wake = asyncio.Event()
         self._calibrated_at: float | None = None
-        self._last_t = [-float("inf")] * 3  # newest stamp per stream (camera, serial, sonar)
+        self._streams: list[Source[Any]] = []  # camera, serial, sonar: the kinds' order
+        self._last_t = [-float("inf")] * 3  # newest re-based stamp per stream
         self._last_wall = [-float("inf")] * 3  # when it arrived (monotonic)
-        self._work: queue.SimpleQueue[tuple[Sample, float] | None] = queue.SimpleQueue()
+        self._work: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.viewer: Any = None
         self._thumb: Any = None
+        self._t_read = 0.0  # stamp of the sample the worker is feeding
 
     # ---------------------------------------------------------------- intake
     def _intake(self, s: Sample, t_arrival: float) -> None:
-        """Re-base the stamp, make a frame's image match its recorded bytes, record, queue."""
+        """Re-base the stamp, make a frame's image match its recorded bytes, record, queue, and
+        release what is now in order."""
         if self._t0 is None:
             self._t0 = s.t
+        t_read = s.t  # the source's own stamp, for the latency
         t = round(s.t - self._t0, 6)
         if isinstance(s, Frame):
             jpeg = s.jpeg if s.jpeg is not None else encode_jpeg(s.image)
@@ -107,58 +125,80 @@ class Daemon:
         kind = _KIND[type(s)]
         self._last_t[kind] = t
         self._last_wall[kind] = t_arrival
-        heapq.heappush(self._heap, (t, kind, self._seq, s, t_arrival))
+        heapq.heappush(self._heap, (t, kind, self._seq, s, t_read))
         self._seq += 1
-        self._wake.set()
+        self._release(final=False)
 
     async def _pump(self, src: Source[Any]) -> None:
         async for sample in src:
             self._intake(sample, time.monotonic())
 
     # ---------------------------------------------------------------- processing
-    def _release(self, final: bool) -> None:
-        """Hand the pipeline worker every queued sample old enough that nothing stamped earlier
-        can still arrive (or everything, at the end)."""
-        # Each stream's samples arrive in stamp order, so once a stream has delivered a sample
-        # stamped t it will deliver nothing earlier: the smallest such t over the streams is the
-        # watermark. A quiet stream (unplugged, silent) is skipped after QUIET_S.
-        now = time.monotonic()
-        quiet = now - QUIET_S - (self._t0 or 0.0)
-        horizon = min(self._last_t[k] if now - self._last_wall[k] < QUIET_S else quiet
-                      for k in range(3))
-        while self._heap and (final or self._heap[0][0] <= horizon):
-            _, _, _, s, t_arrival = heapq.heappop(self._heap)
-            self._work.put((s, t_arrival))
-        if final:
+    def _watermark(self, k: int, now: float) -> float:
+        """Stream k's watermark (re-based s): every sample of it not yet taken in is stamped at
+        or after this."""
+        t0 = self._t0 or 0.0
+        w = self._last_t[k]  # each stream delivers in stamp order
+        src = self._streams[k] if k < len(self._streams) else None
+        if src is not None and src.pending == 0:
+            w = max(w, round(src.horizon - t0, 6))  # rounding is monotonic: still a bound
+        if now - self._last_wall[k] >= QUIET_S:
+            w = max(w, round(now - QUIET_S - t0, 6))
+        return w
+
+    def _release(self, final: bool = False) -> None:
+        """Hand the pipeline worker every queued sample that nothing still to come can precede
+        (or everything, at the end)."""
+        heap = self._heap
+        if heap and not final:
+            now = time.monotonic()
+            marks = [self._watermark(k, now) for k in range(3)]
+            while heap:
+                t, kind = heap[0][0], heap[0][1]
+                # The replay's order is (stamp, kind): a sample may go once every other
+                # stream's next sample is sure to come after it in that order.
+                if any(k != kind and (t, kind) >= (marks[k], k) for k in range(3)):
+                    break
+                _, _, _, s, t_read = heapq.heappop(heap)
+                self._work.put((s, t_read))
+        elif final:
+            while heap:
+                _, _, _, s, t_read = heapq.heappop(heap)
+                self._work.put((s, t_read))
             self._work.put(None)
 
     def _worker(self) -> None:
         """The pipeline, in time order, on its own thread: the marker refinement at start takes
-        seconds and must not stall the loop (or the sources' hand-over would fall behind the
-        reorder horizon)."""
+        seconds and must not stall the loop (or the sources' hand-over would fall behind)."""
+        self.pipeline.on_frame = self._on_frame
         while True:
             item = self._work.get()
             if item is None:
                 break
             if item[0] == "command":
-                self._run_command(item[1], item[2])  # type: ignore[misc]
+                self._run_command(item[1], item[2])
                 continue
-            s, t_arrival = item
+            s, t_read = item
+            self._t_read = t_read
             for pose in self.pipeline.feed(s):
                 self._emit(pose)
-            if isinstance(s, Frame):
-                quick = self.pipeline.quick_pose
-                if quick is not None:
-                    if self._calibrated_at is None:
-                        self._calibrated_at = time.monotonic()
-                    # Frames that queued up while the markers were being refined measure the
-                    # start-up, not the latency: count from those that arrived after it.
-                    steady = t_arrival >= self._calibrated_at
-                    self._show(quick, t_arrival if steady else None)
-            if isinstance(s, Frame) and self.viewer is not None and s.index % 5 == 0:
-                self._thumb = draw_detections(s.image, self.pipeline.last_detections)
         for pose in self.pipeline.finish():
             self._emit(pose)
+
+    def _on_frame(self, frame: Frame) -> None:
+        """The pipeline has found a frame's LEDs (worker thread): show its quick pose at once,
+        before the fusion and mapping work the frame triggers."""
+        p = self.pipeline
+        quick = p.quick_pose
+        if quick is not None:
+            if self._calibrated_at is None:
+                self._calibrated_at = time.monotonic()
+            # Frames read while the markers were being refined measure the start-up, not the
+            # latency: count from those read after it.
+            steady = self._t_read >= self._calibrated_at
+            self._show(quick, self._t_read if steady else None)
+        if self.viewer is not None and frame.index % 5 == 0:
+            self._thumb = draw_detections(frame.image, p.last_detections)
 
     def _emit(self, pose: Pose) -> None:
         """An exact pose (fused with the serial samples around its time): into poses.csv."""
@@ -167,32 +207,40 @@ class Daemon:
         if pose.status != "ok" or self.state.last_pose is None:
             self._show(pose, None)  # the display learns of gaps from the exact path
 
-    def _show(self, pose: Pose, t_arrival: float | None) -> None:
-        """A pose for the operator: the frame's quick pose as soon as its LEDs are found."""
+    def _show(self, pose: Pose, t_read: float | None) -> None:
+        """A pose for the operator (worker thread): on to the viewer, on our loop."""
         self.state.last_pose = pose
-        if t_arrival is not None:
-            lat = self.state.latency_ms
-            lat.append(1e3 * (time.monotonic() - t_arrival))
-            del lat[:-2000]
+        if self.viewer is not None:
+            self.loop.call_soon_threadsafe(self._shown, pose, t_read)
+        else:
+            self._shown(pose, t_read)
+
+    def _shown(self, pose: Pose, t_read: float | None) -> None:
+        """The pose reaches the viewer's server (or, headless, the operator's callback); the
+        latency of a steady frame ends here."""
+        if self.viewer is not None:
+            self.viewer.update_pose(pose)
         if self.on_pose is not None:
             self.on_pose(pose)
+        if t_read is not None:
+            lat = self.state.latency_ms
+            lat.append(1e3 * (time.monotonic() - t_read))
+            del lat[:-100_000]
 
-    async def _consume(self) -> None:
-        period = 0.02
+    async def _quiet_check(self) -> None:
+        """Apply the quiet rule now and then (arrivals and horizons release everything else)."""
         last = time.monotonic()
         while True:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), period)
-            self._wake.clear()
+            await asyncio.sleep(QUIET_CHECK_S)
             now = time.monotonic()
-            lagged = now - last > 2 * period
+            lagged = now - last > 2 * QUIET_CHECK_S
             last = now
             if lagged:
                 # The loop was held up: samples the readers handed over meanwhile may still be
-                # queued behind us. Let them in before deciding what is old enough.
+                # queued behind us. Let them in before the quiet rule judges the silence.
                 await asyncio.sleep(0)
                 continue
-            self._release(final=False)
+            self._release()
 
     # ---------------------------------------------------------------- viewer
     def _start_viewer(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -206,7 +254,6 @@ class Daemon:
         viewer = self.viewer
         self.pipeline.mapper.on_points = lambda xyz, i: loop.call_soon_threadsafe(
             viewer.add_points, xyz, i)
-        self.on_pose = lambda pose: loop.call_soon_threadsafe(viewer.update_pose, pose)
         viewer.on_control("pause_map", lambda on: self._command("pause", on))
         viewer.on_control("clear_map", lambda: self._command("clear", None))
         viewer.on_control("export_ply", lambda: self._command("export", None))
@@ -293,6 +340,9 @@ class Daemon:
         self.state.pipeline = self.pipeline
         camera, serial, sonar = open_sources(cfg)
         self.state.sources = {"camera": camera, "serial": serial, "sonar": sonar}
+        self._streams = [camera, serial, sonar]
+        for src in self._streams:
+            src.on_advance = self._release
         self.loop = loop
         if cfg.viewer.enabled:
             self._start_viewer(loop)
@@ -301,7 +351,8 @@ class Daemon:
         try:
             async with camera, serial, sonar, asyncio.TaskGroup() as tg:
                 workers = [tg.create_task(self._pump(s)) for s in (camera, serial, sonar)]
-                workers += [tg.create_task(self._consume()), tg.create_task(self._flusher())]
+                workers += [tg.create_task(self._quiet_check()),
+                            tg.create_task(self._flusher())]
                 if self.viewer is not None:
                     workers.append(tg.create_task(self._viewer_ticker()))
                 if ready is not None:

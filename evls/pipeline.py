@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -122,6 +123,9 @@ class Pipeline:
         self.tracker = LedTracker(expect=self._expect)
         self.last_detections: Detections | None = None
         self.quick_pose: Pose | None = None
+        #: Called with each frame as soon as its LEDs are found and :attr:`quick_pose` is set,
+        #: before the fusion and mapping work the frame triggers (the live display's hook).
+        self.on_frame: Callable[[Frame], None] | None = None
         self.refined_markers: list[MarkerSpec] = []
         self.fit: CameraFit | None = None
         self.fusion: Fusion | None = None
@@ -233,6 +237,8 @@ class Pipeline:
         det = self.tracker.detect(frame.t, frame.image)
         self.last_detections = det
         self.quick_pose = self._quick_pose(frame.t, det)
+        if self.on_frame is not None:
+            self.on_frame(frame)
         self._pending.append(_Pending(
             frame.t,
             None if det.red is None else det.red.px,

@@ -42,17 +42,21 @@ sources sharing one clock keep their recorded alignment to each other.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import enum
 import logging
+import math
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from types import TracebackType
 from typing import Final, Generic, Self, TypeVar
 
 from evls.samples import Sample
 
 __all__ = [
+    "HEARTBEAT_S",
     "Backoff",
     "Overflow",
     "PlaybackClock",
@@ -67,6 +71,10 @@ S = TypeVar("S", bound=Sample)
 
 #: How long a blocking call in a reader thread may block before it looks at the stop flag, s.
 POLL_S: Final = 0.1
+
+#: How often a quiet live reader reports that nothing new has come (its horizon), s. It bounds how
+#: long a frame waits in the daemon's reorder buffer for a silent serial line.
+HEARTBEAT_S: Final = 0.01
 
 
 class SourceError(Exception):
@@ -195,6 +203,25 @@ class Source(ABC, Generic[S]):
         # time.monotonic() of the last data (or of the connection, before any), for stall checks.
         # A float assignment is atomic, so the reader thread writes it without a lock.
         self._last_data: float | None = None
+        self._horizon = -math.inf
+        #: Called on the loop (no arguments) whenever :attr:`horizon` advances; the consumer's.
+        self.on_advance: Callable[[], None] | None = None
+
+    # ------------------------------------------------------------------ ordering
+    @property
+    def horizon(self) -> float:
+        """Every sample this source has not queued yet will be stamped at or after this time
+        (monotonic, s; −inf while unknown). Read it on the loop. Together with ``pending == 0``
+        it bounds every sample still to come, which is what lets a consumer merge streams in
+        stamp order without waiting out a quiet one."""
+        return self._horizon
+
+    def _set_horizon(self, t: float) -> None:
+        """Advance the horizon to ``t`` (on the loop; never moves back)."""
+        if t > self._horizon:
+            self._horizon = t
+            if self.on_advance is not None:
+                self.on_advance()
 
     # ------------------------------------------------------------------ what the panel sees
     @property
@@ -452,6 +479,15 @@ class ThreadedSource(Source[S]):
     def _taken(self) -> None:
         if self.overflow is not Overflow.LATEST:
             self._permits.release()
+
+    def _advance(self, t: float) -> None:
+        """Thread side: every sample from now on will be stamped at or after ``t`` (s). Posted
+        behind the samples already handed over, so the loop never sees it overtake one."""
+        loop = self._loop
+        if loop is None or self._closed:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody is listening
+            loop.call_soon_threadsafe(self._set_horizon, t)
 
     # ------------------------------------------------------------------ for the thread body
     def _stopping(self) -> bool:

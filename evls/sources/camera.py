@@ -233,6 +233,7 @@ class FileCamera(ThreadedSource[Frame]):
                     self.counters["bad"] += 1
                     continue
                 t = self.clock.to_run(t_rec)
+                self._advance(t)  # the next frame is stamped t: nothing earlier is coming
                 if self._sleep_until(t):
                     return
                 self.counters["frames"] += 1

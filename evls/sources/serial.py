@@ -1,17 +1,18 @@
 """Serial sources: the vehicle's depth + IMU line, live through pyserial or from a ``serial.log``.
 
 * :class:`LiveSerial` — a reader thread over ``serial.serial_for_url(device, baudrate,
-  timeout=0.1)``, so ``/dev/ttyUSB0``, a pty path, ``socket://host:port``, ``loop://`` and
-  ``spy://…`` all work. Bytes → :class:`~evls.wire.nmea.LineSplitter` → ``Line(t, raw)``: whole
-  lines, CR/LF stripped, anything else exactly as received (garbage and over-long lines included:
-  judging them is the NMEA parser's job, and it counts them). Faults: the device cannot be
-  opened, or vanishes mid-stream (pyserial raises ``SerialException``/``OSError``: USB adapter
-  unplugged, pty closed, TCP peer gone) → status ``"reconnecting in … s (…)"``, the partial line
-  is discarded and the port is reopened with backoff from 0.1 s doubling to ``reconnect_max_s``
-  (1 s by default, so the source is reading again within about a second of the device coming
-  back, well inside 2 s); no bytes for ``stall_s`` while open → status ``"stalled: …"``. A
-  consumer that falls more than ``maxsize`` lines behind loses the newest lines, counted in
-  ``dropped`` (a UART cannot be paused: blocking would only move the loss into the kernel).
+  timeout=0.01)``, so ``/dev/ttyUSB0``, a pty path, ``socket://host:port``, ``loop://`` and
+  ``spy://…`` all work (the short timeout lets a quiet line advance the source's ``horizon``).
+  Bytes → :class:`~evls.wire.nmea.LineSplitter` → ``Line(t, raw)``: whole lines, CR/LF stripped,
+  anything else exactly as received (garbage and over-long lines included: judging them is the NMEA
+  parser's job, and it counts them). Faults: the device cannot be opened, or vanishes mid-stream
+  (pyserial raises ``SerialException``/``OSError``: USB adapter unplugged, pty closed, TCP peer
+  gone) → status ``"reconnecting in … s (…)"``, the partial line is discarded and the port is
+  reopened with backoff from 0.1 s doubling to ``reconnect_max_s`` (1 s by default, so the source
+  is reading again within about a second of the device coming back, well inside 2 s); no bytes for
+  ``stall_s`` while open → status ``"stalled: …"``. A consumer that falls more than ``maxsize``
+  lines behind loses the newest lines, counted in ``dropped`` (a UART cannot be paused: blocking
+  would only move the loss into the kernel).
 * :class:`FileSerial` — a dive's ``serial.log``, every line at its recorded time on a
   :class:`~evls.sources.base.PlaybackClock`, lossless; then status ``"end of file"``.
 
@@ -32,7 +33,7 @@ import serial
 from evls.divefiles import read_serial_log
 from evls.samples import Line
 from evls.sources.base import (
-    POLL_S,
+    HEARTBEAT_S,
     Backoff,
     Overflow,
     PlaybackClock,
@@ -119,7 +120,7 @@ class LiveSerial(ThreadedSource[Line]):
         self._set_status(f"opening {self.device}")
         while not self._stopping():
             try:
-                port = serial.serial_for_url(self.device, self.baudrate, timeout=POLL_S,
+                port = serial.serial_for_url(self.device, self.baudrate, timeout=HEARTBEAT_S,
                                              write_timeout=_WRITE_TIMEOUT_S)
             except (serial.SerialException, OSError, ValueError) as exc:
                 # ValueError is a malformed URL: retrying will not fix it, but a live source never
@@ -144,11 +145,15 @@ class LiveSerial(ThreadedSource[Line]):
             lost = False
             try:
                 while not self._stopping():
-                    # Block for the first byte (≤ 0.1 s), then take whatever else is waiting, so
+                    # Block for the first byte (≤ 10 ms), then take whatever else is waiting, so
                     # the stamp is taken as soon as the line's last byte is in.
                     data = port.read(port.in_waiting or 1)
                     t = time.monotonic()
                     if not data:
+                        # Nothing came: any line still to come is stamped later than t. Said
+                        # every 10 ms, so a silent vehicle does not hold the camera's frames
+                        # back in the daemon's reorder buffer.
+                        self._advance(t)
                         continue
                     self._mark_data(t)
                     self.counters["bytes"] += len(data)
@@ -156,6 +161,7 @@ class LiveSerial(ThreadedSource[Line]):
                         self.counters["lines"] += 1
                         if not self._emit(Line(t, raw)):
                             return
+                    self._advance(t)  # also after a partial line: its stamp will be later
             except (serial.SerialException, OSError) as exc:
                 lost = True
                 why = f"device lost: {exc}"
@@ -218,6 +224,7 @@ class FileSerial(ThreadedSource[Line]):
         self._set_status("playing")
         for t_rec, raw in loaded.rows:
             t = self.clock.to_run(t_rec)
+            self._advance(t)  # the next line is stamped t: nothing earlier is coming
             if self._sleep_until(t):
                 return
             self.counters["lines"] += 1

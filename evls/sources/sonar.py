@@ -180,6 +180,13 @@ class LiveSonar(Source[Chunk]):
             reconnect_max_s=cfg.reconnect_max_s,
         )
 
+    @property
+    def horizon(self) -> float:
+        """Now: reads are stamped on the loop and queued in the same step (``_put`` pauses only
+        when the queue is full, and then ``pending`` is not 0), so whatever is not queued yet
+        will be stamped later than this moment."""
+        return time.monotonic()
+
     async def _start(self) -> None:
         self._task = asyncio.create_task(self._run(), name=f"evls-{self.name}")
 
@@ -321,6 +328,7 @@ class FileSonar(ThreadedSource[Chunk]):
         self._set_status("playing")
         for t_rec, data in loaded.rows:
             t = self.clock.to_run(t_rec)
+            self._advance(t)  # the next chunk is stamped t: nothing earlier is coming
             if self._sleep_until(t):
                 return
             self.counters["chunks"] += 1
