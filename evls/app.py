@@ -101,6 +101,9 @@ class Daemon:
         self.viewer: Any = None
         self._thumb: Any = None
         self._t_read = 0.0  # stamp of the sample the worker is feeding
+        self._fed = 0  # samples fed to the pipeline (where a control applies, for the replay)
+        self._last_t_fed = 0.0
+        self._exported: str = ""
 
     # ---------------------------------------------------------------- intake
     def _intake(self, s: Sample, t_arrival: float) -> None:
@@ -180,6 +183,8 @@ class Daemon:
                 continue
             s, t_read = item
             self._t_read = t_read
+            self._fed += 1
+            self._last_t_fed = s.t
             for pose in self.pipeline.feed(s):
                 self._emit(pose)
         for pose in self.pipeline.finish():
@@ -254,27 +259,38 @@ class Daemon:
         viewer = self.viewer
         self.pipeline.mapper.on_points = lambda xyz, i: loop.call_soon_threadsafe(
             viewer.add_points, xyz, i)
-        viewer.on_control("pause_map", lambda on: self._command("pause", on))
-        viewer.on_control("clear_map", lambda: self._command("clear", None))
+        viewer.on_control("pause_map", lambda on: self._command("pause_map", on))
+        viewer.on_control("clear_map", lambda: self._command("clear_map", None))
+        viewer.on_control("threshold", lambda v: self._command("threshold", v))
         viewer.on_control("export_ply", lambda: self._command("export", None))
 
     def _command(self, what: str, arg: Any) -> None:
-        """A viewer control: carried out by the pipeline thread between two samples (the map is
-        only ever touched from there)."""
-        self._work.put(("command", what, arg))  # type: ignore[arg-type]
+        """A viewer control (on our loop): carried out by the pipeline thread between two
+        samples (the map is only ever touched from there)."""
+        self._work.put(("command", what, arg))
 
     def _run_command(self, what: str, arg: Any) -> None:
-        mapper = self.pipeline.mapper
-        if what == "pause":
-            mapper.paused = bool(arg)
-        elif what == "clear":
-            mapper.clear()
-            if self.viewer is not None:
-                self.loop.call_soon_threadsafe(self.viewer.clear_points)
-        elif what == "export":
+        """A map control, on the worker thread: applied, and recorded where it was applied so
+        the replay applies it there too (see :mod:`evls.record`)."""
+        p = self.pipeline
+        if what == "export":
+            what, arg = "flush_map", None  # what an export does to the map
+        value = 0.0 if arg is None else float(arg)
+        try:
+            p.control(what, value)
+        except ValueError as exc:
+            logger.warning("viewer control ignored: %s", exc)
+            return
+        self.loop.call_soon_threadsafe(self.recorder.control, self._fed, self._last_t_fed, what,
+                                       value)
+        if what == "clear_map" and self.viewer is not None:
+            self.loop.call_soon_threadsafe(self.viewer.clear_points)
+        if what == "flush_map":
             assert self.state.folder is not None
-            n = mapper.write_ply(self.state.folder / "cloud.ply")
-            logger.info("exported %d points to %s", n, self.state.folder / "cloud.ply")
+            path = self.state.folder / f"cloud-at-{self._last_t_fed:.0f}s.ply"
+            n = p.mapper.write_ply(path)
+            self._exported = f"{n} points → {path.name}"
+            logger.info("exported %d points to %s", n, path)
 
     def _panel(self) -> dict[str, str]:
         p, st = self.pipeline, self.state
@@ -290,8 +306,10 @@ class Daemon:
             "serial ok / bad": f"{c.serial_ok} / {c.serial_bad}",
             "sonar ok / bad / reconnects": f"{p.mapper.parser.packets_ok} / "
             f"{p.mapper.parser.bad_packets} / {src['sonar'].counters.get('reconnects', 0)}",
-            "map points": str(p.mapper.map.n_voxels),
+            "map voxels": str(p.mapper.voxels_seen),
         }
+        if self._exported:
+            out["export"] = self._exported
         if pose is not None and pose.status != "lost":
             out["depth (m)"] = f"{-pose.z:.3f}"
             out["yaw (deg)"] = f"{np.degrees(pose.yaw):.1f}"
@@ -369,6 +387,7 @@ class Daemon:
             self._release(final=True)
             while worker.is_alive():  # polled: to_thread would leave an executor thread
                 await asyncio.sleep(0.01)
+            await asyncio.sleep(0)  # what the worker handed to the loop (controls) runs first
             self.poses.close()
             self.recorder.close()
             if self.viewer is not None:

@@ -148,3 +148,25 @@ def find_video(dive: Path) -> Path | None:
         if p.exists():
             return p
     return None
+
+
+# ------------------------------------------------------------------------ controls.log
+
+
+def read_controls_log(path: Path) -> Loaded[tuple[int, float, str, float]]:
+    """Read a recorded run's ``controls.log`` → ``[(n, t, name, value)]`` in file order
+    (see :mod:`evls.record`); a missing file is no controls."""
+    out: Loaded[tuple[int, float, str, float]] = Loaded()
+    if not Path(path).exists():
+        return out
+    for i, row in enumerate(Path(path).read_text().splitlines()):
+        parts = row.split()
+        if not parts:
+            continue
+        try:
+            n, t, name, value = int(parts[0]), float(parts[1]), parts[2], float(parts[3])
+        except (ValueError, IndexError):
+            out.fail(f"line {i + 1}: not '<n> <t> <name> <value>'")
+            continue
+        out.rows.append((n, t, name, value))
+    return out

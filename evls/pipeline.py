@@ -303,6 +303,36 @@ class Pipeline:
             self.mapper.place(fusion.pose_at)
         return out
 
+    # ---------------------------------------------------------------- operator controls
+    CONTROLS = ("pause_map", "clear_map", "threshold", "flush_map")
+
+    def control(self, name: str, value: float | None = None) -> None:
+        """Apply one of the viewer's map controls, between two samples.
+
+        ``pause_map`` (value 1/0), ``clear_map``, ``threshold`` (0–255: the echo threshold for
+        beams from now on), ``flush_map`` (what an export does to the map: merge what is
+        staged). The daemon records each with the stamp of the sample fed just before it, and
+        the replay applies it at the same place, so a run with controls still replays to the
+        same cloud.
+
+        Raises:
+            ValueError: Unknown control or bad value.
+        """
+        m = self.mapper
+        if name == "pause_map":
+            m.set_paused(bool(value))
+        elif name == "clear_map":
+            m.clear()
+        elif name == "threshold":
+            if value is None:
+                raise ValueError("threshold needs a value")
+            m.set_threshold(value)
+        elif name == "flush_map":
+            m.flush()
+            m.map.flush()
+        else:
+            raise ValueError(f"unknown control {name!r}; one of {', '.join(self.CONTROLS)}")
+
     def write_outputs(self, out: Path) -> dict[str, Any]:
         """The end-of-run products beside poses.csv: cloud.ply, debris.json, debris.png."""
         d = self.cfg.debris

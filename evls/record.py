@@ -1,7 +1,10 @@
 """The recorder: every raw input of a live run, as it arrives, into a dive folder (§4).
 
 ``camera.avi`` (the camera's own JPEG bytes, unchanged) + ``camera.csv``, ``serial.log``,
-``sonar.bin`` and ``dive.toml`` with the settings in force. :meth:`Recorder.flush` is called at
+``sonar.bin``, ``dive.toml`` with the settings in force, and ``controls.log``: the operator's map
+controls, one per line, ``<n> <t> <name> <value>`` — applied after the first ``n`` samples of
+the run in time order (the order the replay merges them in; ``t`` is the stamp of the n-th, for
+people), so that ``evls replay`` applies them at the same place. :meth:`Recorder.flush` is called at
 least once a second by the daemon, so a crash loses at most the last second; every file stays
 readable up to its last flush (the AVI header is rewritten at each flush).
 """
@@ -52,6 +55,7 @@ class Recorder:
         self._csv.write("frame,t\n")
         self._serial: BinaryIO = open(self.folder / "serial.log", "wb")  # noqa: SIM115
         self._sonar: BinaryIO = open(self.folder / "sonar.bin", "wb")  # noqa: SIM115
+        self._controls: TextIO = open(self.folder / "controls.log", "w")  # noqa: SIM115
         self.frames = self.lines = self.chunks = 0
 
     def frame(self, f: Frame) -> None:
@@ -73,16 +77,21 @@ class Recorder:
         self._sonar.write(format_sonar_record(c.t, c.data))
         self.chunks += 1
 
+    def control(self, n: int, t: float, name: str, value: float) -> None:
+        """Record one map control, applied after the first ``n`` samples (the n-th stamped
+        ``t``)."""
+        self._controls.write(f"{n} {t:.6f} {name} {value!r}\n")
+
     def flush(self) -> None:
         """Everything received so far reaches the OS (called ≥ 1 Hz)."""
         if self._video is not None:
             self._video.flush()
-        for f in (self._csv, self._serial, self._sonar):
+        for f in (self._csv, self._serial, self._sonar, self._controls):
             f.flush()
 
     def close(self) -> None:
         """Finish the files."""
         if self._video is not None:
             self._video.close()
-        for f in (self._csv, self._serial, self._sonar):
+        for f in (self._csv, self._serial, self._sonar, self._controls):
             f.close()

@@ -2,7 +2,9 @@
 
 Writes ``poses.csv`` (one row per frame) and ``summary.json`` (INTERFACES.md §7) into the output
 folder. The dive's inputs are taken from the folder whatever the config's sources say; the rest of
-the config (vehicle, water, pose method) applies.
+the config (vehicle, water, pose method) applies. A recorded live run's ``controls.log`` (the
+operator's map controls) is applied where the live run applied it, so the cloud comes out the
+same too.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 from evls import __version__
 from evls.calibration import load_calibration
 from evls.config import Config
+from evls.divefiles import read_controls_log
 from evls.outputs import PosesWriter, write_json_atomic
 from evls.pipeline import Pipeline
 from evls.samples import Frame
@@ -44,10 +47,17 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
     out.mkdir(parents=True, exist_ok=True)
     pipeline = Pipeline(cfg, calib)
     writer = PosesWriter(out / "poses.csv")
+    controls = read_controls_log(dive / "controls.log")
+    if controls.problem:
+        reader.problems.add("controls.log", controls.bad, controls.problem)
+    pending = sorted(controls.rows, key=lambda c: c[0])  # stable: file order among equals
     t_wall0 = time.perf_counter()
     t_data0: float | None = None
     try:
-        for sample in reader.samples():
+        for n, sample in enumerate(reader.samples()):
+            while pending and pending[0][0] <= n:  # applied after the first n samples
+                _, _, name, value = pending.pop(0)
+                pipeline.control(name, value)
             if realtime:
                 if t_data0 is None:
                     t_data0 = sample.t
@@ -58,6 +68,8 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
                 writer.write(pose)
             if progress is not None and isinstance(sample, Frame):
                 progress(1)
+        for _, _, name, value in pending:
+            pipeline.control(name, value)
         for pose in pipeline.finish():
             writer.write(pose)
     finally:

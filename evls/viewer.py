@@ -23,10 +23,14 @@ Per-tick cost is therefore O(chunk), independent of the total. The total shown i
 (``max_points``): the oldest sealed chunks are removed first, so memory stays bounded (about
 31 B per shown point across viser's buffers and ours).
 
-Updates that arrive faster than the display needs (pose at camera rate, status, sweep, cloud
-batches) are only stored by the setters and flushed together by :meth:`Viewer.tick` inside one
-``server.atomic()`` block, so a client never sees a half-updated frame (e.g. points and colours
-of different lengths).
+The vehicle's pose is sent as soon as :meth:`Viewer.update_pose` is called (two small messages:
+it is what the operator steers by). Everything else that arrives faster than the display needs
+(trail, status, sweep, cloud batches) is only stored by the setters and flushed together by
+:meth:`Viewer.tick` inside one ``server.atomic()`` block, so a client never sees a half-updated
+frame (e.g. points and colours of different lengths).
+
+The cloud it is given is the voxel map's, each voxel once at its first hit
+(:attr:`evls.mapping.mapper.SonarMapper.on_points`), so what it shows is bounded by the map.
 """
 
 from __future__ import annotations
@@ -341,7 +345,9 @@ class Viewer:
                                               position=tuple(map(float, camera.center)))
 
     def update_pose(self, pose: Pose) -> None:
-        """Move the vehicle to ``pose`` (at the next :meth:`tick`).
+        """Move the vehicle to ``pose`` now (two small messages; the trail follows at the next
+        :meth:`tick`): the pose is what the operator steers by, so it does not wait for the
+        10 Hz tick.
 
         A ``lost`` pose (or one with non-finite values) only recolours the vehicle; it stays where
         it was last seen.
@@ -351,6 +357,9 @@ class Viewer:
         """
         self._pose = pose
         self._pose_dirty = True
+        if not self._closed:
+            with self._server.atomic():
+                self._flush_vehicle()
 
     def add_points(self, xyz: npt.ArrayLike, intensity: npt.ArrayLike) -> None:
         """Add points to the cloud (shown at the next :meth:`tick`).
@@ -660,6 +669,10 @@ class Viewer:
         return _LUT_HEIGHT[np.clip(k, 0.0, 255.0).astype(np.uint8)]
 
     def _flush_pose(self) -> None:
+        self._flush_vehicle()
+        self._flush_trail()
+
+    def _flush_vehicle(self) -> None:
         pose = self._pose
         if not self._pose_dirty or pose is None:
             return
@@ -674,6 +687,8 @@ class Viewer:
         if pose.status != self._shown_status:
             self._shown_status = pose.status
             self._body.color = STATUS_RGB.get(pose.status, STATUS_RGB["lost"])
+
+    def _flush_trail(self) -> None:
         if self._trail_dirty:
             self._trail_dirty = False
             # A fixed number of segments, the unused ones collapsed onto the oldest point: the

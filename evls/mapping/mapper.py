@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -46,7 +46,7 @@ from evls.mapping.beams import (
 )
 from evls.mapping.debris import DebrisSettings, find_debris, write_debris_report
 from evls.mapping.ply import write_ply
-from evls.mapping.voxels import SpeckleSettings, TankBounds, VoxelCloud, VoxelMap
+from evls.mapping.voxels import NewVoxels, SpeckleSettings, TankBounds, VoxelCloud, VoxelMap
 from evls.wire.imagenex import (
     DEFAULT_OPTIONS,
     N_SAMPLES,
@@ -230,18 +230,46 @@ class SonarMapper:
         # Placed beams (pose resolved) waiting for the vectorised detection and insertion.
         self._pending: list[_Beam] = []
         self._pending_pose: list[tuple[float, float, float, float, float, float]] = []
-        #: Called with each batch of points placed into the map ((N, 3) map m, (N,) 0–1):
-        #: the viewer's feed. Runs on the caller's thread.
+        #: Called with the points that opened a new voxel of the map, each voxel once, at its
+        #: first hit ((N, 3) map m float32, (N,) 0–1 float32): the viewer's feed, so what it
+        #: shows is bounded by the voxel map, not by the beams received. Runs on the caller's
+        #: thread.
         self.on_points: Callable[[npt.NDArray[np.float32], npt.NDArray[np.float32]], None] | \
             None = None
         #: While True, beams are parsed and counted but nothing is added to the map.
         self.paused = False
+        self._new = NewVoxels(self.settings.voxel_m, self.settings.bounds())
+
+    @property
+    def voxels_seen(self) -> int:
+        """Voxels hit since the start (or the last :meth:`clear`): the points the viewer was
+        given. A plain int, safe to read from another thread (``map.n_voxels`` is not: it
+        merges the map's staged points)."""
+        return self._new.count
 
     def clear(self) -> None:
         """Empty the map (the counters and the stream parser carry on)."""
         self.flush()
         self.map = VoxelMap(self.settings.voxel_m, self.settings.bounds(),
                             self.settings.max_voxels)
+        self._new = NewVoxels(self.settings.voxel_m, self.settings.bounds())
+
+    def set_paused(self, paused: bool) -> None:
+        """Pause or resume adding to the map; beams placed before take effect first."""
+        self.flush()
+        self.paused = bool(paused)
+
+    def set_threshold(self, threshold: float) -> None:
+        """Change the absolute echo threshold (0–255) for the beams from now on; beams placed
+        before are detected with the old one. The map keeps what it holds (clear it to rebuild
+        with the new threshold only).
+
+        Raises:
+            ValueError: Out of range.
+        """
+        self.flush()
+        self.settings = replace(self.settings, threshold=float(threshold))
+        self._beam_settings = self.settings.beam_settings()
 
     # ------------------------------------------------------------------ input
     def feed(self, t: float, data: bytes | bytearray | memoryview) -> int:
@@ -414,8 +442,9 @@ class SonarMapper:
             return 0
         n = self.map.insert(xyz, inten)
         c.points_mapped += n
-        if self.on_points is not None:
-            self.on_points(xyz.astype(np.float32), inten.astype(np.float32))
+        first = self._new.first_hits(xyz)
+        if self.on_points is not None and len(first):
+            self.on_points(xyz[first].astype(np.float32), inten[first].astype(np.float32))
         return n
 
     # ------------------------------------------------------------------ output

@@ -27,7 +27,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-__all__ = ["BYTES_PER_VOXEL", "SpeckleSettings", "TankBounds", "VoxelCloud", "VoxelMap"]
+__all__ = ["BYTES_PER_VOXEL", "NewVoxels", "SpeckleSettings", "TankBounds", "VoxelCloud",
+           "VoxelMap"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -307,6 +308,72 @@ class VoxelMap:
             "map_bytes": self.nbytes,
             "map_mb": round(self.nbytes / 2**20, 3),
         }
+
+
+class NewVoxels:
+    """Which points fall into a voxel no earlier point fell into: the live display's dedup.
+
+    A dense bit per voxel over the bounds' box (2 MB for the 5 m tank at 2 cm), so a batch costs
+    O(batch) whatever has been seen before — unlike the map's sorted arrays, which are merged
+    in large batches precisely because a merge costs O(map). A voxel edge so fine that the bits
+    would pass :attr:`MAX_BYTES` is doubled until they fit (the display is then coarser than
+    the map, never bigger than it).
+
+    Attributes:
+        voxel_m: The voxel edge used, m (``voxel_m`` given, or coarser).
+        bounds: The region; points outside it are never new (the map drops them too).
+        count: Voxels seen so far.
+    """
+
+    MAX_BYTES: Final = 64 * 2**20
+
+    def __init__(self, voxel_m: float, bounds: TankBounds) -> None:
+        """Nothing seen yet.
+
+        Args:
+            voxel_m: Voxel edge, m (> 0).
+            bounds: The map's bounds.
+        """
+        b = bounds
+        half = b.radius_m + b.margin_m
+        self.bounds = b
+        self._lo = np.array([b.center_xy[0] - half, b.center_xy[1] - half,
+                             -b.depth_m - b.margin_m])
+        size = np.array([2 * half, 2 * half, b.depth_m + 2 * b.margin_m])
+        v = float(voxel_m)
+        while True:
+            dims = np.maximum(np.ceil(size / v).astype(np.int64), 1)
+            if int(np.prod(dims)) <= 8 * self.MAX_BYTES:
+                break
+            v *= 2.0
+        self.voxel_m = v
+        self._dims = dims
+        self._bits = np.zeros((int(np.prod(dims)) + 7) // 8, np.uint8)
+        self.count = 0
+
+    def first_hits(self, xyz: npt.NDArray[np.floating]) -> npt.NDArray[np.intp]:
+        """Mark the voxels of ``xyz`` seen; return the indices of the points that were first into
+        a voxel (in order: the earliest point of each new voxel).
+
+        Args:
+            xyz: (N, 3) points, ``map``, m.
+
+        Returns:
+            Indices into ``xyz``, ascending.
+        """
+        p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        inside = np.flatnonzero(self.bounds.inside(p))
+        if len(inside) == 0:
+            return inside
+        idx = np.clip(np.floor((p[inside] - self._lo) / self.voxel_m).astype(np.int64), 0,
+                      self._dims - 1)
+        keys = (idx[:, 0] * self._dims[1] + idx[:, 1]) * self._dims[2] + idx[:, 2]
+        uk, first = np.unique(keys, return_index=True)  # the first point of each voxel
+        byte, bit = uk >> 3, (1 << (uk & 7)).astype(np.uint8)
+        new = (self._bits[byte] & bit) == 0
+        np.bitwise_or.at(self._bits, byte[new], bit[new])  # .at: several bits of one byte
+        self.count += int(new.sum())
+        return np.sort(inside[first[new]])
 
 
 def voxels_in_tank(voxel_m: float, bounds: TankBounds) -> int:
