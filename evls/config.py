@@ -43,6 +43,7 @@ class CameraConfig(_Section):
     fps: Annotated[float, Field(gt=0, le=240)] = 15.0
     width: Annotated[int, Field(ge=0)] = 0
     height: Annotated[int, Field(ge=0)] = 0
+    loop: bool = False
 
 
 class SerialConfig(_Section):

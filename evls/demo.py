@@ -5,7 +5,9 @@
 2. Stands its devices up with the emulator: a pty for the serial line and an 831L TCP head on
    127.0.0.1 (the camera is the dive's video, played at its recorded pace).
 3. Runs the daemon against them exactly as against hardware (``evls run``), recording into
-   ``<cache>/recordings/``, and prints where to look.
+   ``<cache>/recordings/``, and prints where to look. The dive loops (the emulator and the
+   video start again together every :func:`~evls.divefiles.loop_period_s`), so the demo runs
+   until Ctrl-C or ``duration_s``.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def demo_config(dive: Path, endpoints: Endpoints) -> Config:
     """The daemon's config for the emulated devices of ``dive``."""
     base = load_config(dive / "config.toml")
     data = base.model_dump()
-    data["camera"] = {"source": "file", "file": str(dive / "camera.avi")}
+    data["camera"] = {"source": "file", "file": str(dive / "camera.avi"), "loop": True}
     data["serial"] = {"source": "live", "device": endpoints.serial}
     data["sonar"].update({"source": "live", "device": endpoints.sonar})
     data["calibration"] = {"dir": str(dive / "calib")}
@@ -65,7 +67,7 @@ def demo_config(dive: Path, endpoints: Endpoints) -> Config:
 async def run_demo(dive: Path, duration_s: float | None,
                    ready: Callable[[RunState, Endpoints], None] | None = None) -> dict[str, Any]:
     """Emulate the dive's devices and run the daemon against them."""
-    emulator = DiveEmulator(dive, sonar_port=0)
+    emulator = DiveEmulator(dive, sonar_port=0, loop=True)
     got: asyncio.Future[Endpoints] = asyncio.get_running_loop().create_future()
     stop_emulator = asyncio.Event()
     start = asyncio.Event()
@@ -80,9 +82,7 @@ async def run_demo(dive: Path, duration_s: float | None,
             if ready is not None:
                 ready(state, endpoints)
 
-        limit = DEMO_DURATION_S + 1.0 if duration_s is None else min(duration_s,
-                                                                    DEMO_DURATION_S + 1.0)
-        summary = await daemon.run(duration_s=limit, ready=on_ready)
+        summary = await daemon.run(duration_s=duration_s, ready=on_ready)
     finally:
         stop_emulator.set()
         await emu_task

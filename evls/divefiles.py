@@ -141,6 +141,28 @@ def write_camera_csv(path: Path, times: list[float]) -> None:
             f.write(f"{k},{t:.6f}\n")
 
 
+#: The pause between two passes of a looped dive (``evls emulate --loop``, ``[camera] loop``), s.
+LOOP_GAP_S = 0.5
+
+
+def loop_period_s(dive: Path) -> float:
+    """How often a looped dive starts again, s: from its first to its last stamp over
+    ``camera.csv``, ``serial.log`` and ``sonar.bin``, plus :data:`LOOP_GAP_S`. The emulator and
+    a looping file camera both take it from here, so their passes stay aligned for ever."""
+    dive = Path(dive)
+    stamps: list[float] = []
+    if (dive / "camera.csv").exists():
+        rows = read_camera_csv(dive / "camera.csv").rows
+        stamps += [rows[0][1], rows[-1][1]] if rows else []
+    if (dive / "serial.log").exists():
+        rows_s = read_serial_log(dive / "serial.log").rows
+        stamps += [rows_s[0][0], rows_s[-1][0]] if rows_s else []
+    if (dive / "sonar.bin").exists():
+        rows_b = read_sonar_bin(dive / "sonar.bin").rows
+        stamps += [rows_b[0][0], rows_b[-1][0]] if rows_b else []
+    return (max(stamps) - min(stamps) if stamps else 0.0) + LOOP_GAP_S
+
+
 def find_video(dive: Path) -> Path | None:
     """The dive's video: ``camera.avi``/``.mkv``/``.mp4`` or a ``camera/`` folder of PNGs."""
     for name in ("camera.avi", "camera.mkv", "camera.mp4", "camera"):

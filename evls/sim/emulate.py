@@ -10,7 +10,10 @@
   time, so the head runs at the recorded pace. A malformed command gets no answer and is counted.
 * **Camera**: the dive's video file and ``camera.csv`` (a file source reads it at recorded pace).
 
-Stops cleanly on Ctrl-C / SIGTERM or when the dive ends (``loop`` starts it again instead).
+Stops cleanly on Ctrl-C / SIGTERM or when the dive ends. ``loop`` starts it again instead, every
+:func:`~evls.divefiles.loop_period_s` (the dive's span plus a 0.5 s pause), on a fixed schedule
+so a looping file camera (``[camera] loop``) stays aligned with it; the host stamps what it
+receives, so a client's times keep increasing across passes.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from evls.divefiles import find_video, read_serial_log, read_sonar_bin
+from evls.divefiles import find_video, loop_period_s, read_serial_log, read_sonar_bin
 from evls.wire.imagenex import ImagenexError, ReturnStreamParser, SwitchCommand, encode_return
 
 logger = logging.getLogger(__name__)
@@ -106,8 +109,11 @@ class DiveEmulator:
         self.sonar_host = sonar_host
         self.sonar_port = sonar_port
         self.loop = loop
+        self.period_s = loop_period_s(self.dive)
+        """One pass of the dive, s (the loop's schedule)."""
         self.stats = EmulatorStats(recorded_bad_packets=self.rec.bad_packets)
         self._start = 0.0
+        self._pass = asyncio.Event()  # set (and replaced) when a new pass starts
         self._next_reply = 0
         self._master = -1
         self._slave = -1
@@ -118,10 +124,6 @@ class DiveEmulator:
     def _due(self, t_rec: float) -> float:
         """Seconds until recorded time ``t_rec`` comes round on this run's clock."""
         return self._start + (t_rec - self.rec.t0) - time.monotonic()
-
-    def _duration(self) -> float:
-        ends = [x[-1][0] for x in (self.rec.serial, self.rec.replies) if x]
-        return (max(ends) - self.rec.t0) if ends else 0.0
 
     # ---------------------------------------------------------------- serial
     async def _serial_task(self) -> None:
@@ -191,8 +193,10 @@ class DiveEmulator:
             self._bad(str(exc))
             return
         self.stats.sonar_commands += 1
-        if self._next_reply >= len(self.rec.replies):
-            return  # the recording has run out: the head says nothing more
+        while self._next_reply >= len(self.rec.replies):
+            if not self.loop:
+                return  # the recording has run out: the head says nothing more
+            await self._pass.wait()  # a head keeps pinging: answer from the next pass
         t, packet, code = self.rec.replies[self._next_reply]
         self._next_reply += 1
         if code != cmd.range_code:
@@ -238,11 +242,18 @@ class DiveEmulator:
                 starter = asyncio.ensure_future(start.wait())
                 await asyncio.wait({stopper, starter}, return_when=asyncio.FIRST_COMPLETED)
                 starter.cancel()
+            origin = time.monotonic()
+            k = 0
             while not stop.is_set():
-                self._start = time.monotonic()
+                # A fixed schedule (not "when the last pass ended"), so passes never drift.
+                self._start = origin + k * self.period_s
+                k += 1
                 self._next_reply = 0
+                self._pass.set()
+                self._pass = asyncio.Event()
                 serial = asyncio.ensure_future(self._serial_task())
-                end = asyncio.ensure_future(asyncio.sleep(self._duration() + 0.5))
+                end = asyncio.ensure_future(
+                    asyncio.sleep(max(0.0, self._start + self.period_s - time.monotonic())))
                 done, _ = await asyncio.wait({stopper, end}, return_when=asyncio.FIRST_COMPLETED)
                 serial.cancel()
                 end.cancel()

@@ -10,7 +10,8 @@
 * :class:`FileCamera` — a dive's ``camera.avi|.mkv|.mp4`` or ``camera/`` PNG folder with the
   ``camera.csv`` beside it, **lossless** (the reader waits for the consumer), each frame handed
   over at its recorded time on a :class:`~evls.sources.base.PlaybackClock`. At the end: status
-  ``"end of file"`` and the iterator ends.
+  ``"end of file"`` and the iterator ends — or, looping (``[camera] loop``, the demo), the video
+  starts again one :func:`~evls.divefiles.loop_period_s` later, times and numbers running on.
 
 Frame ``t`` is ``time.monotonic()`` right after ``read()`` returns (live), or the recorded time
 shifted onto this run's clock (file). ``index`` counts frames read from the stream (live: across
@@ -172,6 +173,7 @@ class FileCamera(ThreadedSource[Frame]):
         *,
         clock: PlaybackClock | None = None,
         maxsize: int = 8,
+        loop_period_s: float | None = None,
         name: str = "camera",
     ) -> None:
         """Check that the files exist; nothing is read until ``async with``.
@@ -182,12 +184,16 @@ class FileCamera(ThreadedSource[Frame]):
             clock: Maps recorded times onto this run's clock; share one between the file
                 sources of a dive. Default: a clock of its own.
             maxsize: Frames decoded ahead of the consumer at most.
+            loop_period_s: Play the video again and again, pass k at its recorded times plus
+                k times this (s; :func:`evls.divefiles.loop_period_s`, which the emulator's
+                passes keep to as well), frame numbers running on; None plays it once.
             name: Name for logs and the panel.
 
         Raises:
             SourceError: If the video or the csv does not exist.
         """
         super().__init__(name, overflow=Overflow.WAIT, maxsize=maxsize)
+        self.loop_period_s = loop_period_s
         self.video = Path(video)
         self.csv = Path(csv) if csv is not None else _csv_for(self.video)
         self.clock = clock if clock is not None else PlaybackClock()
@@ -223,7 +229,19 @@ class FileCamera(ThreadedSource[Frame]):
             logger.warning("%s: %s: %d unreadable rows (%s)", self.name, self.csv, loaded.bad,
                            loaded.problem)
         self._set_status("playing")
-        rows = iter(loaded.rows)
+        n_numbers = max((number for number, _ in loaded.rows), default=-1) + 1
+        rounds = 0
+        while True:
+            if not self._play(loaded.rows, rounds, n_numbers):
+                return
+            if self.loop_period_s is None or not loaded.rows:
+                break
+            rounds += 1
+        self._set_status("end of file")
+
+    def _play(self, rows: list[tuple[int, float]], k: int, n_numbers: int) -> bool:
+        """Pass ``k`` over the video; False if the source is closing."""
+        shift = k * (self.loop_period_s or 0.0)
         images = self._images()
         try:
             for number, t_rec in rows:
@@ -232,16 +250,16 @@ class FileCamera(ThreadedSource[Frame]):
                     # The video is shorter than the csv (or this frame will not decode).
                     self.counters["bad"] += 1
                     continue
-                t = self.clock.to_run(t_rec)
+                t = self.clock.to_run(t_rec + shift)
                 self._advance(t)  # the next frame is stamped t: nothing earlier is coming
                 if self._sleep_until(t):
-                    return
+                    return False
                 self.counters["frames"] += 1
-                if not self._emit(Frame(t, number, image, jpeg)):
-                    return
+                if not self._emit(Frame(t, number + k * n_numbers, image, jpeg)):
+                    return False
         except SourceError as exc:
             self._set_status(str(exc))
-            return
+            return False
         finally:
             images.close()
-        self._set_status("end of file")
+        return True

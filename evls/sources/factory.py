@@ -14,7 +14,10 @@ directory, as ``config.example.toml`` says).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from evls.config import CameraConfig, Config, SerialConfig, SonarConfig
+from evls.divefiles import loop_period_s
 from evls.samples import Chunk, Frame, Line
 from evls.sources.base import PlaybackClock, Source, SourceError
 from evls.sources.camera import FileCamera, LiveCamera
@@ -37,7 +40,9 @@ def camera_source(cfg: CameraConfig, clock: PlaybackClock | None = None) -> Sour
         SourceError: For a file source whose file (or ``camera.csv`` beside it) is missing.
     """
     if cfg.source == "file":
-        return FileCamera(_file("camera", cfg.file), clock=clock)
+        video = Path(_file("camera", cfg.file))
+        period = loop_period_s(video.parent) if cfg.loop and video.parent.is_dir() else None
+        return FileCamera(video, clock=clock, loop_period_s=period)
     return LiveCamera(cfg.device, fps=cfg.fps, width=cfg.width, height=cfg.height)
 
 
