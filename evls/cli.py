@@ -12,7 +12,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from evls import __version__
 
@@ -129,8 +129,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     total = len(read_camera_csv(csv).rows) if csv.exists() else None
     try:
         with tqdm(total=total, unit="frame", desc="replay", disable=None, leave=False) as bar:
-            result = replay(dive, Path(args.calib), cfg, Path(args.out), args.realtime,
-                            progress=bar.update)
+            if args.view:
+                result = _replay_with_viewer(args, dive, cfg, bar.update)
+            else:
+                result = replay(dive, Path(args.calib), cfg, Path(args.out), args.realtime,
+                                progress=bar.update)
     except (CalibrationError, DiveError) as exc:
         raise UsageError(str(exc)) from None
     s = result.summary
@@ -141,6 +144,25 @@ def cmd_replay(args: argparse.Namespace) -> int:
     for note in s["problems"]:
         print(f"note: {note}")
     return 0
+
+
+def _replay_with_viewer(args: argparse.Namespace, dive: Path, cfg: Any,
+                        progress: Any) -> Any:
+    """``replay --view``: the same replay while the viewer serves it; it keeps serving after
+    the end until Ctrl-C."""
+    import asyncio
+
+    from evls.replay_view import replay_view
+    from evls.viewer import ViewerError
+
+    def ready(url: str) -> None:
+        print(f"viewer: {url}   (serving until Ctrl-C, also after the replay ends)", flush=True)
+
+    try:
+        return asyncio.run(replay_view(dive, Path(args.calib), cfg, Path(args.out),
+                                       args.realtime, ready=ready, progress=progress))
+    except ViewerError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -276,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", help="configuration file (TOML)")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--realtime", action="store_true", help="pace the replay as recorded")
+    s.add_argument("--view", action="store_true",
+                   help="serve the 3D viewer ([viewer] host/port) while replaying, and after "
+                   "it until Ctrl-C; without it nothing listens on a port")
     s.set_defaults(func=cmd_replay)
 
     s = sub.add_parser("simulate", help="make a synthetic dive folder with truth")

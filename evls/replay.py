@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import platform
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,7 @@ from evls import __version__
 from evls.calibration import load_calibration
 from evls.config import Config
 from evls.divefiles import read_controls_log
+from evls.fusion import Pose
 from evls.outputs import PosesWriter, write_json_atomic
 from evls.pipeline import Pipeline
 from evls.samples import Frame
@@ -39,13 +41,28 @@ class ReplayResult:
 
 
 def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool = False,
-           progress: Any = None) -> ReplayResult:
-    """Run the pipeline over ``dive`` into ``out`` (created)."""
+           progress: Any = None, on_pipeline: Callable[[Pipeline], None] | None = None,
+           on_pose: Callable[[Pose], None] | None = None) -> ReplayResult:
+    """Run the pipeline over ``dive`` into ``out`` (created).
+
+    Args:
+        dive: The dive folder.
+        calib_dir: Its calibration folder.
+        cfg: The settings (sources ignored: the dive's files are read).
+        out: The output folder.
+        realtime: Pace the samples as recorded (else as fast as the machine allows).
+        progress: Called with 1 for every frame.
+        on_pipeline: Called once with the pipeline before the first sample (to attach hooks,
+            as :mod:`evls.replay_view` does); on this thread.
+        on_pose: Called with every pose row as it is written; on this thread.
+    """
     calib = load_calibration(calib_dir)
     reader = DiveReader(dive)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pipeline = Pipeline(cfg, calib)
+    if on_pipeline is not None:
+        on_pipeline(pipeline)
     writer = PosesWriter(out / "poses.csv")
     controls = read_controls_log(dive / "controls.log")
     if controls.problem:
@@ -66,12 +83,16 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
                     time.sleep(wait)
             for pose in pipeline.feed(sample):
                 writer.write(pose)
+                if on_pose is not None:
+                    on_pose(pose)
             if progress is not None and isinstance(sample, Frame):
                 progress(1)
         for _, _, name, value in pending:
             pipeline.control(name, value)
         for pose in pipeline.finish():
             writer.write(pose)
+            if on_pose is not None:
+                on_pose(pose)
     finally:
         writer.close()
     products = pipeline.write_outputs(out)

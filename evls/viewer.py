@@ -497,6 +497,20 @@ class Viewer:
         if name == "colour_by":
             self._set_colour_by(str(value))
 
+    def set_controls_enabled(self, enabled: bool) -> None:
+        """Enable or grey out the map controls (pause, clear, threshold, export); colouring
+        stays, it only changes the picture. A replay greys them out: its map is the dive's.
+
+        Args:
+            enabled: Whether the operator may use them.
+        """
+        if self._closed:
+            return
+        for name in ("pause_map", "threshold"):
+            self._inputs[name].disabled = not enabled
+        for button in self._buttons.values():
+            button.disabled = not enabled
+
     def tick(self) -> None:
         """Send what changed since the last tick, as one atomic update. Call ~10 Hz.
 
