@@ -9,11 +9,16 @@ so the recording replays to the same poses, bit for bit.
 
 **The reorder buffer** releases a sample once no other stream can still deliver one stamped
 before it: each stream's *watermark* is its newest stamp, or, with nothing of it queued, its
-source's :attr:`~evls.sources.base.Source.horizon` (a quiet serial line says every 10 ms that
+source's :attr:`~evls.sources.base.Source.horizon` (a quiet serial line says every 5 ms that
 nothing came; the sonar client stamps on this loop, so its horizon is now). A frame therefore
 waits for at most one serial heartbeat, not for the serial line to speak again — which it does
 not do for seconds when the vehicle's sensor drops out. Only a stream that reports no horizon
 and has been silent for :data:`QUIET_S` is skipped by time (see its caveat).
+
+**Shedding.** A frame that arrives while the pipeline still has :data:`MAX_FRAMES_IN_FLIGHT`
+frames in hand is dropped at intake, before it is recorded (latest frame wins, end to end): on a
+machine too slow for the camera's rate the latency stays bounded instead of a queue growing,
+and the recording still replays to the same poses. ``frames_shed`` counts them.
 
 **Latency** (``frame_to_pose_ms`` in ``summary.json``, the panel) runs from a frame's stamp
 (taken by the camera reader right after the read) to its quick pose being handed to the viewer's
@@ -32,6 +37,7 @@ import heapq
 import logging
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -47,7 +53,7 @@ from evls.config import Config
 from evls.fusion import Pose
 from evls.outputs import PosesWriter, write_json_atomic
 from evls.pipeline import Pipeline
-from evls.record import Recorder, new_dive_folder
+from evls.record import Recorder, RecorderThread, new_dive_folder
 from evls.samples import Chunk, Frame, Line, Sample
 from evls.sources.base import Source
 from evls.sources.factory import open_sources
@@ -60,6 +66,14 @@ QUIET_S = 1.0
 """A stream that has delivered nothing and reported no horizon for this long (s) no longer holds
 the others back (a live camera stuck in a read). Bit-for-bit replay holds unless such a stream
 then delivers a sample stamped before the others' released ones (a reader starved that long)."""
+GIL_SWITCH_S = 0.001
+"""The interpreter's thread switch interval while the daemon runs, s (Python's default is 5 ms):
+the pipeline thread runs long stretches of Python, and every hand-over on the way from the
+camera to the viewer (reader thread → loop → pipeline → loop) may wait that long for the GIL."""
+MAX_FRAMES_IN_FLIGHT = 3
+"""Frames taken in but not yet through the pipeline beyond which a new frame is dropped at
+intake (not recorded, counted in ``frames_shed``): a machine too slow for the camera's rate, or
+a stall, sheds frames instead of growing a queue and the latency with it."""
 QUIET_CHECK_S = 0.05
 """How often the quiet rule is looked at (s); everything else releases on arrival."""
 FLUSH_S = 0.5
@@ -80,6 +94,7 @@ class RunState:
     pipeline: Pipeline | None = None
     latency_ms: list[float] = field(default_factory=list)
     viewer_url: str | None = None
+    frames_shed: int = 0
 
 
 class Daemon:
@@ -101,6 +116,8 @@ class Daemon:
         self.viewer: Any = None
         self._thumb: Any = None
         self._t_read = 0.0  # stamp of the sample the worker is feeding
+        self._frames_in = 0  # frames queued for the pipeline (written by the loop only)
+        self._frames_done = 0  # frames through it (written by the worker only)
         self._fed = 0  # samples fed to the pipeline (where a control applies, for the replay)
         self._last_t_fed = 0.0
         self._exported: str = ""
@@ -113,7 +130,16 @@ class Daemon:
             self._t0 = s.t
         t_read = s.t  # the source's own stamp, for the latency
         t = round(s.t - self._t0, 6)
+        if isinstance(s, Frame) and self._behind():
+            # Latest frame wins, end to end: a pose from a frame that waits behind others is
+            # worse than none. It is dropped before it is recorded, so the replay sees the
+            # same frames the pipeline did.
+            self.state.frames_shed += 1
+            self._last_t[0], self._last_wall[0] = t, t_arrival
+            self._release(final=False)
+            return
         if isinstance(s, Frame):
+            self._frames_in += 1
             jpeg = s.jpeg if s.jpeg is not None else encode_jpeg(s.image)
             image = s.image if s.jpeg is not None else decode_jpeg(jpeg)
             assert image is not None
@@ -131,6 +157,13 @@ class Daemon:
         heapq.heappush(self._heap, (t, kind, self._seq, s, t_read))
         self._seq += 1
         self._release(final=False)
+
+    def _behind(self) -> bool:
+        """Whether the pipeline has :data:`MAX_FRAMES_IN_FLIGHT` frames not yet through it
+        (never while the markers are still being refined: that start-up backlog is expected,
+        and the frames it holds are the ones the refinement wants)."""
+        in_flight = self._frames_in - self._frames_done
+        return in_flight >= MAX_FRAMES_IN_FLIGHT and self.pipeline.fusion is not None
 
     async def _pump(self, src: Source[Any]) -> None:
         async for sample in src:
@@ -187,6 +220,8 @@ class Daemon:
             self._last_t_fed = s.t
             for pose in self.pipeline.feed(s):
                 self._emit(pose)
+            if isinstance(s, Frame):
+                self._frames_done += 1
         for pose in self.pipeline.finish():
             self._emit(pose)
 
@@ -300,7 +335,7 @@ class Daemon:
         src = st.sources
         out = {
             "fix": "calibrating" if p.fusion is None else (pose.status if pose else "–"),
-            "frames": str(c.frames),
+            "frames (shed)": f"{c.frames} ({st.frames_shed})",
             "latency (ms)": f"{lat[len(lat) // 2]:.0f} / p99 {lat[int(len(lat) * .99)]:.0f}"
             if lat else "–",
             "serial ok / bad": f"{c.serial_ok} / {c.serial_bad}",
@@ -352,7 +387,7 @@ class Daemon:
         folder = new_dive_folder(Path(cfg.record.dir))
         self.state.folder = folder
         self.state.started = time.monotonic()
-        self.recorder = Recorder(folder, cfg, cfg.camera.fps)
+        self.recorder = RecorderThread(Recorder(folder, cfg, cfg.camera.fps))
         self.poses = PosesWriter(folder / "poses.csv")
         self.pipeline = Pipeline(cfg, self.calib)
         self.state.pipeline = self.pipeline
@@ -365,6 +400,8 @@ class Daemon:
         if cfg.viewer.enabled:
             self._start_viewer(loop)
         worker = threading.Thread(target=self._worker, name="evls-pipeline", daemon=True)
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(GIL_SWITCH_S)
         worker.start()
         try:
             async with camera, serial, sonar, asyncio.TaskGroup() as tg:
@@ -388,8 +425,11 @@ class Daemon:
             while worker.is_alive():  # polled: to_thread would leave an executor thread
                 await asyncio.sleep(0.01)
             await asyncio.sleep(0)  # what the worker handed to the loop (controls) runs first
+            sys.setswitchinterval(switch)
             self.poses.close()
-            self.recorder.close()
+            self.recorder.begin_close()
+            while self.recorder.alive:  # polled, so the loop (and the viewer) keep running
+                await asyncio.sleep(0.01)
             if self.viewer is not None:
                 await self.viewer.aclose()
         products = self.pipeline.write_outputs(folder)
@@ -399,6 +439,7 @@ class Daemon:
         summary["sources"] = {k: {"status": s.status, **s.counters}
                               for k, s in self.state.sources.items()}
         lat = sorted(self.state.latency_ms)
+        summary["frames_shed"] = self.state.frames_shed
         summary["timings"] = {
             "wall_s": round(time.monotonic() - self.state.started, 3),
             "frame_to_pose_ms_p50": round(lat[len(lat) // 2], 2) if lat else None,

@@ -12,8 +12,11 @@ readable up to its last flush (the AVI header is rewritten at each flush).
 from __future__ import annotations
 
 import datetime as dt
+import logging
+import queue
+import threading
 from pathlib import Path
-from typing import BinaryIO, TextIO
+from typing import Any, BinaryIO, TextIO
 
 from evls import __version__
 from evls.config import Config, config_to_toml
@@ -95,3 +98,68 @@ class Recorder:
             self._video.close()
         for f in (self._csv, self._serial, self._sonar, self._controls):
             f.close()
+
+
+logger = logging.getLogger(__name__)
+
+
+class RecorderThread:
+    """A :class:`Recorder` whose writes happen on a thread of their own, in call order.
+
+    The daemon's loop must not block on the disk: a ``write()`` into the page cache is quick
+    until the kernel throttles a process that dirties pages faster than they are written back
+    (another program writing big files is enough), and then it blocks for tens of ms. Here the
+    loop only queues; the samples are immutable, so nothing is copied.
+
+    Same methods as :class:`Recorder`; :meth:`close` finishes the files and joins the thread.
+    """
+
+    def __init__(self, recorder: Recorder) -> None:
+        self.recorder = recorder
+        self.folder = recorder.folder
+        self._q: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="evls-recorder", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while (item := self._q.get()) is not None:
+            name, args = item
+            try:
+                getattr(self.recorder, name)(*args)
+            except Exception:  # a full disk must not kill the run: log, carry on
+                logger.exception("recorder: %s failed", name)
+        self.recorder.close()
+
+    def frame(self, f: Frame) -> None:
+        """Queue one frame."""
+        self._q.put(("frame", (f,)))
+
+    def line(self, line: Line) -> None:
+        """Queue one serial line."""
+        self._q.put(("line", (line,)))
+
+    def chunk(self, c: Chunk) -> None:
+        """Queue one sonar read."""
+        self._q.put(("chunk", (c,)))
+
+    def control(self, n: int, t: float, name: str, value: float) -> None:
+        """Queue one map control (see :meth:`Recorder.control`)."""
+        self._q.put(("control", (n, t, name, value)))
+
+    def flush(self) -> None:
+        """Queue a flush of everything queued before it."""
+        self._q.put(("flush", ()))
+
+    def begin_close(self) -> None:
+        """Queue the end: what is queued is written, then the files are finished."""
+        self._q.put(None)
+
+    @property
+    def alive(self) -> bool:
+        """Whether the thread is still writing."""
+        return self._thread.is_alive()
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Write what is queued, finish the files, and join the thread."""
+        self.begin_close()
+        self._thread.join(timeout_s)

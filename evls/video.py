@@ -118,6 +118,7 @@ class MjpegAviWriter:
         self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 — closed in close()
         self._index: list[tuple[int, int]] = []  # (offset from 'movi', size)
         self._max = 0
+        self._movi_bytes = 0
         self._f.write(self._header())
         self._movi_start = self._f.tell() - 4  # position of the 'movi' fourcc
         self.frames = 0
@@ -125,7 +126,7 @@ class MjpegAviWriter:
     def _header(self) -> bytes:
         w, h = self.size
         n = len(self._index)
-        movi_size = 4 + sum(8 + s + (s & 1) for _, s in self._index)
+        movi_size = 4 + self._movi_bytes
         us = round(1e6 / self.fps)
         avih = _AVIH.pack(us, 0, 0, 0x10, n, 0, 1, self._max, w, h)
         strh = _STRH.pack(b"vids", b"MJPG", 0, 0, 0, 0, 1000, round(self.fps * 1000), 0, n,
@@ -145,6 +146,7 @@ class MjpegAviWriter:
         self._f.write(b"00dc" + struct.pack("<I", len(jpeg)) + jpeg + (b"\0" if len(jpeg) & 1
                                                                        else b""))
         self._index.append((offset, len(jpeg)))
+        self._movi_bytes += 8 + len(jpeg) + (len(jpeg) & 1)  # kept, not summed at each flush
         self._max = max(self._max, len(jpeg))
         self.frames += 1
 

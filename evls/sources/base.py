@@ -74,7 +74,7 @@ POLL_S: Final = 0.1
 
 #: How often a quiet live reader reports that nothing new has come (its horizon), s. It bounds how
 #: long a frame waits in the daemon's reorder buffer for a silent serial line.
-HEARTBEAT_S: Final = 0.01
+HEARTBEAT_S: Final = 0.005
 
 
 class SourceError(Exception):

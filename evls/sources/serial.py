@@ -1,7 +1,7 @@
 """Serial sources: the vehicle's depth + IMU line, live through pyserial or from a ``serial.log``.
 
 * :class:`LiveSerial` — a reader thread over ``serial.serial_for_url(device, baudrate,
-  timeout=0.01)``, so ``/dev/ttyUSB0``, a pty path, ``socket://host:port``, ``loop://`` and
+  timeout=0.005)``, so ``/dev/ttyUSB0``, a pty path, ``socket://host:port``, ``loop://`` and
   ``spy://…`` all work (the short timeout lets a quiet line advance the source's ``horizon``).
   Bytes → :class:`~evls.wire.nmea.LineSplitter` → ``Line(t, raw)``: whole lines, CR/LF stripped,
   anything else exactly as received (garbage and over-long lines included: judging them is the NMEA
@@ -145,13 +145,13 @@ class LiveSerial(ThreadedSource[Line]):
             lost = False
             try:
                 while not self._stopping():
-                    # Block for the first byte (≤ 10 ms), then take whatever else is waiting, so
+                    # Block for the first byte (≤ 5 ms), then take whatever else is waiting, so
                     # the stamp is taken as soon as the line's last byte is in.
                     data = port.read(port.in_waiting or 1)
                     t = time.monotonic()
                     if not data:
                         # Nothing came: any line still to come is stamped later than t. Said
-                        # every 10 ms, so a silent vehicle does not hold the camera's frames
+                        # every 5 ms, so a silent vehicle does not hold the camera's frames
                         # back in the daemon's reorder buffer.
                         self._advance(t)
                         continue
