@@ -51,8 +51,9 @@ def demo_dive(simulate: Callable[[Path], Any]) -> tuple[Path, bool]:
     return folder, False
 
 
-def demo_config(dive: Path, endpoints: Endpoints) -> Config:
-    """The daemon's config for the emulated devices of ``dive``."""
+def demo_config(dive: Path, endpoints: Endpoints, viewer_port: int = 8080) -> Config:
+    """The daemon's config for the emulated devices of ``dive`` (viewer on ``viewer_port``;
+    0 = any free one)."""
     base = load_config(dive / "config.toml")
     data = base.model_dump()
     data["camera"] = {"source": "file", "file": str(dive / "camera.avi"), "loop": True}
@@ -60,13 +61,15 @@ def demo_config(dive: Path, endpoints: Endpoints) -> Config:
     data["sonar"].update({"source": "live", "device": endpoints.sonar})
     data["calibration"] = {"dir": str(dive / "calib")}
     data["record"] = {"enabled": True, "dir": str(cache_dir() / "recordings")}
-    data["viewer"] = {"host": "127.0.0.1", "port": 8080}
+    data["viewer"] = {"host": "127.0.0.1", "port": viewer_port}
     return Config.model_validate(data)
 
 
 async def run_demo(dive: Path, duration_s: float | None,
-                   ready: Callable[[RunState, Endpoints], None] | None = None) -> dict[str, Any]:
-    """Emulate the dive's devices and run the daemon against them."""
+                   ready: Callable[[RunState, Endpoints], None] | None = None,
+                   viewer_port: int = 8080) -> dict[str, Any]:
+    """Emulate the dive's devices and run the daemon against them, until ``duration_s`` (s)
+    or Ctrl-C / SIGTERM (the dive loops)."""
     emulator = DiveEmulator(dive, sonar_port=0, loop=True)
     got: asyncio.Future[Endpoints] = asyncio.get_running_loop().create_future()
     stop_emulator = asyncio.Event()
@@ -74,7 +77,7 @@ async def run_demo(dive: Path, duration_s: float | None,
     emu_task = asyncio.create_task(emulator.run(got.set_result, stop_emulator, start))
     try:
         endpoints = await asyncio.wait_for(got, 10)
-        cfg = demo_config(dive, endpoints)
+        cfg = demo_config(dive, endpoints, viewer_port)
         daemon = Daemon(cfg)
 
         def on_ready(state: RunState) -> None:

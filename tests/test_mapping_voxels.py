@@ -105,3 +105,22 @@ def test_stats_and_validation() -> None:
     assert s["voxels"] == 1 and s["points_in"] == 1 and s["map_bytes"] == BYTES_PER_VOXEL
     with pytest.raises(ValueError):
         VoxelMap(0.0)
+
+
+def test_new_voxels_each_voxel_once() -> None:
+    """The viewer's dedup: the first point into each voxel, within a batch and across batches;
+    nothing outside the map's bounds; a grid too fine to hold in bits is coarsened."""
+    from evls.mapping.voxels import NewVoxels, TankBounds
+
+    bounds = TankBounds(2.5, 5.0)
+    nv = NewVoxels(0.02, bounds)
+    assert nv.voxel_m == 0.02
+    a = np.array([[0.001, 0.001, -1.001], [0.005, 0.005, -1.005],  # same voxel: first only
+                  [0.5, 0.5, -2.0], [9.0, 0.0, -1.0]])  # a new one; one outside the tank
+    np.testing.assert_array_equal(nv.first_hits(a), [0, 2])
+    b = np.array([[0.5, 0.5, -2.0], [0.003, 0.003, -1.003], [1.0, 1.0, -3.0]])
+    np.testing.assert_array_equal(nv.first_hits(b), [2])  # the others were seen before
+    assert nv.count == 3
+    assert len(nv.first_hits(np.zeros((0, 3)))) == 0
+    fine = NewVoxels(0.002, bounds)  # 2550³ bits would be 2 GB
+    assert fine.voxel_m > 0.002 and fine._bits.nbytes <= NewVoxels.MAX_BYTES

@@ -47,6 +47,8 @@ __all__ = ["FileSerial", "LiveSerial"]
 logger = logging.getLogger(__name__)
 
 _WRITE_TIMEOUT_S = 1.0
+_NO_DATA = "device reports readiness to read but returned no data"
+_SPURIOUS_MAX = 20  # in a row, without data: then the device is taken for lost
 
 
 class LiveSerial(ThreadedSource[Line]):
@@ -54,11 +56,13 @@ class LiveSerial(ThreadedSource[Line]):
 
     Counters: ``lines`` (complete lines read), ``bytes``, ``dropped`` (lines that found the
     queue full), ``open_failures``, ``disconnects`` (the device vanished while open),
+    ``spurious_wakeups`` (readable, then nothing: a pty quirk, not a disconnect),
     ``reconnects`` (successful opens after the first), ``stalls`` (quiet gaps longer than
     ``stall_s`` that ended).
     """
 
-    COUNTERS = ("lines", "bytes", "open_failures", "disconnects", "reconnects")
+    COUNTERS = ("lines", "bytes", "open_failures", "disconnects", "reconnects",
+                "spurious_wakeups")
 
     def __init__(
         self,
@@ -144,10 +148,22 @@ class LiveSerial(ThreadedSource[Line]):
             why = "closed"
             lost = False
             try:
+                spurious = 0
                 while not self._stopping():
                     # Block for the first byte (≤ 5 ms), then take whatever else is waiting, so
                     # the stamp is taken as soon as the line's last byte is in.
-                    data = port.read(port.in_waiting or 1)
+                    try:
+                        data = port.read(port.in_waiting or 1)
+                    except serial.SerialException as exc:
+                        # A pty (the emulator's, a socat link) may report itself readable and
+                        # then return nothing: pyserial calls that a lost device. A device that
+                        # is really gone says so every time (or fails with EIO); a wake-up
+                        # that is followed by data again was spurious.
+                        if not str(exc).startswith(_NO_DATA) or spurious >= _SPURIOUS_MAX:
+                            raise
+                        spurious += 1
+                        self.counters["spurious_wakeups"] += 1
+                        continue
                     t = time.monotonic()
                     if not data:
                         # Nothing came: any line still to come is stamped later than t. Said
@@ -155,6 +171,7 @@ class LiveSerial(ThreadedSource[Line]):
                         # back in the daemon's reorder buffer.
                         self._advance(t)
                         continue
+                    spurious = 0
                     self._mark_data(t)
                     self.counters["bytes"] += len(data)
                     for raw in splitter.feed(data):

@@ -1,0 +1,88 @@
+"""``evls replay --view`` serves the viewer while replaying; without it nothing listens."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_viewer import WireClient, cloud_state
+
+from evls.config import Config, ViewerConfig, load_config
+from evls.replay import replay
+from evls.replay_view import replay_view
+
+pytestmark = pytest.mark.timeout(180)
+
+
+@pytest.fixture(scope="module")
+def dive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("dive") / "d"
+    r = subprocess.run([sys.executable, "-m", "evls", "simulate", "--out", str(out),
+                        "--scenario", "clean", "--seed", "9", "--duration", "4", "--size",
+                        "640x360"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _cfg(dive: Path) -> Config:
+    data = load_config(dive / "config.toml").model_dump()
+    data["viewer"] = ViewerConfig(port=0).model_dump()
+    data["calibration"].update({"refine_frames": 6, "refine_every": 2})
+    return Config.model_validate(data)
+
+
+def test_headless_replay_listens_on_no_port(dive: Path, tmp_path: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    listened: list[object] = []
+    real_listen = socket.socket.listen
+
+    def listen(self: socket.socket, *args: int) -> None:
+        listened.append(self.getsockname())
+        real_listen(self, *args)
+
+    monkeypatch.setattr(socket.socket, "listen", listen)
+    threads = set(threading.enumerate())
+    result = replay(dive, dive / "calib", _cfg(dive), tmp_path / "out")
+    assert result.frames > 0
+    assert listened == []
+    assert set(threading.enumerate()) <= threads  # no server thread either
+
+
+async def test_view_serves_the_replay(dive: Path, tmp_path: Path) -> None:
+    cfg = _cfg(dive)
+    stop = asyncio.Event()
+    urls: list[str] = []
+    clients: list[WireClient] = []
+
+    async def watch(url: str) -> None:
+        client = await WireClient.connect(url)
+        clients.append(client)
+        # Every voxel the replay maps reaches the tab; then the viewer may stop lingering.
+        await client.wait_for(lambda ms: sum(len(p) for p in cloud_state(ms).values()) > 0
+                              and any(m.get("name") == "/vehicle" for m in ms), timeout=60)
+        stop.set()
+
+    tasks: list[asyncio.Task[None]] = []
+
+    def ready(url: str) -> None:
+        urls.append(url)
+        tasks.append(asyncio.ensure_future(watch(url)))
+
+    result = await replay_view(dive, dive / "calib", cfg, tmp_path / "viewed", realtime=True,
+                               stop=stop, ready=ready)
+    await asyncio.wait_for(tasks[0], 10)
+    assert urls and urls[0].startswith("http://127.0.0.1:")
+    shown = np.concatenate(list(cloud_state(clients[0].messages).values()))
+    assert 0 < len(shown) <= result.summary["sonar_map"]["map"]["voxels"]  # one per voxel
+    await clients[0].close()
+    # The outputs are those of a headless replay, bit for bit.
+    replay(dive, dive / "calib", cfg, tmp_path / "headless")
+    for name in ("poses.csv", "cloud.ply"):
+        assert (tmp_path / "viewed" / name).read_bytes() == \
+            (tmp_path / "headless" / name).read_bytes()
