@@ -99,8 +99,10 @@ async def test_daemon_against_emulators(dive: Path, tmp_path: Path) -> None:
     shown = np.concatenate(list(cloud_state(client.messages).values()))
     # (the last beams, mapped while shutting down, may not have been sent before the close)
     assert 0 < len(shown) <= daemon.pipeline.mapper.voxels_seen
-    voxel = cfg.map.voxel_m
-    keys = {tuple(k) for k in np.floor((shown + 10.0) / voxel).astype(int)}
+    b = daemon.pipeline.mapper.settings.bounds()
+    half = b.radius_m + b.margin_m
+    lo = np.array([b.center_xy[0] - half, b.center_xy[1] - half, -b.depth_m - b.margin_m])
+    keys = {tuple(k) for k in np.floor((shown - lo) / cfg.map.voxel_m).astype(int)}
     assert len(keys) == len(shown)  # no two shown points share a voxel
     await client.close()
 
