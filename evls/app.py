@@ -7,6 +7,24 @@ recording's clock starts at 0 and rounded to the microsecond the files keep, and
 to the pipeline in time order (stream order breaking ties, exactly as the replay merges them):
 so the recording replays to the same poses, bit for bit.
 
+**The reorder buffer** releases a sample once no other stream can still deliver one stamped
+before it: each stream's *watermark* is its newest stamp, or, with nothing of it queued, its
+source's :attr:`~evls.sources.base.Source.horizon` (a quiet serial line says every 5 ms that
+nothing came; the sonar client stamps on this loop, so its horizon is now). A frame therefore
+waits for at most one serial heartbeat, not for the serial line to speak again — which it does
+not do for seconds when the vehicle's sensor drops out. Only a stream that reports no horizon
+and has been silent for :data:`QUIET_S` is skipped by time (see its caveat).
+
+**Shedding.** A frame that arrives while the pipeline still has :data:`MAX_FRAMES_IN_FLIGHT`
+frames in hand is dropped at intake, before it is recorded (latest frame wins, end to end): on a
+machine too slow for the camera's rate the latency stays bounded instead of a queue growing,
+and the recording still replays to the same poses. ``frames_shed`` counts them.
+
+**Latency** (``frame_to_pose_ms`` in ``summary.json``, the panel) runs from a frame's stamp
+(taken by the camera reader right after the read) to its quick pose being handed to the viewer's
+server on this loop (or, headless, leaving the pipeline). Frames read while the markers were
+still being refined at start-up are left out: they measure the start-up, not the latency.
+
 Shutdown (Ctrl-C, SIGTERM, ``duration_s``, or the ``stop`` event): the sources are closed, the
 buffer drained, the last frames fused, and ``summary.json`` written; no thread is left behind.
 """
@@ -20,6 +38,7 @@ import logging
 import math
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -33,9 +52,9 @@ from evls import __version__
 from evls.calibration import load_calibration
 from evls.config import Config
 from evls.fusion import Pose
-from evls.outputs import PosesWriter, UnsafePathError, safe_output_path, write_json_atomic
+from evls.outputs import PosesWriter, safe_output_path, write_json_atomic
 from evls.pipeline import Pipeline
-from evls.record import Recorder, new_dive_folder
+from evls.record import Recorder, RecorderThread, new_dive_folder
 from evls.samples import Chunk, Frame, Line, Sample
 from evls.sources.base import Source
 from evls.sources.factory import open_sources
@@ -45,9 +64,19 @@ from evls.vision.draw import draw_detections
 logger = logging.getLogger(__name__)
 
 QUIET_S = 1.0
-"""A stream that has delivered nothing for this long (s) no longer holds the others back. Bit-for-
-bit replay holds unless a stream's delivery stalls longer than this (a starved reader thread):
-then the samples of that second may be fused in another order than their stamps give."""
+"""A stream that has delivered nothing and reported no horizon for this long (s) no longer holds
+the others back (a live camera stuck in a read). Bit-for-bit replay holds unless such a stream
+then delivers a sample stamped before the others' released ones (a reader starved that long)."""
+GIL_SWITCH_S = 0.001
+"""The interpreter's thread switch interval while the daemon runs, s (Python's default is 5 ms):
+the pipeline thread runs long stretches of Python, and every hand-over on the way from the
+camera to the viewer (reader thread → loop → pipeline → loop) may wait that long for the GIL."""
+MAX_FRAMES_IN_FLIGHT = 3
+"""Frames taken in but not yet through the pipeline beyond which a new frame is dropped at
+intake (not recorded, counted in ``frames_shed``): a machine too slow for the camera's rate, or
+a stall, sheds frames instead of growing a queue and the latency with it."""
+QUIET_CHECK_S = 0.05
+"""How often the quiet rule is looked at (s); everything else releases on arrival."""
 FLUSH_S = 0.5
 """The recorder flushes this often (s): a crash loses at most this much."""
 CHECKPOINT_NAME = "map.npz"
@@ -68,6 +97,7 @@ class RunState:
     pipeline: Pipeline | None = None
     latency_ms: list[float] = field(default_factory=list)
     viewer_url: str | None = None
+    frames_shed: int = 0
 
 
 class Daemon:
@@ -81,21 +111,38 @@ class Daemon:
         self._heap: list[tuple[float, int, int, Sample, float]] = []
         self._seq = 0
         self._t0: float | None = None
-        self._wake = asyncio.Event()
         self._calibrated_at: float | None = None
-        self._last_t = [-float("inf")] * 3  # newest stamp per stream (camera, serial, sonar)
+        self._streams: list[Source[Any]] = []  # camera, serial, sonar: the kinds' order
+        self._last_t = [-float("inf")] * 3  # newest re-based stamp per stream
         self._last_wall = [-float("inf")] * 3  # when it arrived (monotonic)
-        self._work: queue.SimpleQueue[tuple[Sample, float] | None] = queue.SimpleQueue()
+        self._work: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.viewer: Any = None
         self._thumb: Any = None
+        self._t_read = 0.0  # stamp of the sample the worker is feeding
+        self._frames_in = 0  # frames queued for the pipeline (written by the loop only)
+        self._frames_done = 0  # frames through it (written by the worker only)
+        self._fed = 0  # samples fed to the pipeline (where a control applies, for the replay)
+        self._last_t_fed = 0.0
+        self._exported: str = ""
 
     # ---------------------------------------------------------------- intake
     def _intake(self, s: Sample, t_arrival: float) -> None:
-        """Re-base the stamp, make a frame's image match its recorded bytes, record, queue."""
+        """Re-base the stamp, make a frame's image match its recorded bytes, record, queue, and
+        release what is now in order."""
         if self._t0 is None:
             self._t0 = s.t
+        t_read = s.t  # the source's own stamp, for the latency
         t = round(s.t - self._t0, 6)
+        if isinstance(s, Frame) and self._behind():
+            # Latest frame wins, end to end: a pose from a frame that waits behind others is
+            # worse than none. It is dropped before it is recorded, so the replay sees the
+            # same frames the pipeline did.
+            self.state.frames_shed += 1
+            self._last_t[0], self._last_wall[0] = t, t_arrival
+            self._release(final=False)
+            return
         if isinstance(s, Frame):
+            self._frames_in += 1
             jpeg = s.jpeg if s.jpeg is not None else encode_jpeg(s.image)
             image = s.image if s.jpeg is not None else decode_jpeg(jpeg)
             assert image is not None
@@ -110,60 +157,93 @@ class Daemon:
         kind = _KIND[type(s)]
         self._last_t[kind] = t
         self._last_wall[kind] = t_arrival
-        heapq.heappush(self._heap, (t, kind, self._seq, s, t_arrival))
+        heapq.heappush(self._heap, (t, kind, self._seq, s, t_read))
         self._seq += 1
-        self._wake.set()
+        self._release(final=False)
+
+    def _behind(self) -> bool:
+        """Whether the pipeline has :data:`MAX_FRAMES_IN_FLIGHT` frames not yet through it
+        (never while the markers are still being refined: that start-up backlog is expected,
+        and the frames it holds are the ones the refinement wants)."""
+        in_flight = self._frames_in - self._frames_done
+        return in_flight >= MAX_FRAMES_IN_FLIGHT and self.pipeline.fusion is not None
 
     async def _pump(self, src: Source[Any]) -> None:
         async for sample in src:
             self._intake(sample, time.monotonic())
 
     # ---------------------------------------------------------------- processing
-    def _release(self, final: bool) -> None:
-        """Hand the pipeline worker every queued sample old enough that nothing stamped earlier
-        can still arrive (or everything, at the end)."""
-        # Each stream's samples arrive in stamp order, so once a stream has delivered a sample
-        # stamped t it will deliver nothing earlier: the smallest such t over the streams is the
-        # watermark. A quiet stream (unplugged, silent) is skipped after QUIET_S.
-        now = time.monotonic()
-        quiet = now - QUIET_S - (self._t0 or 0.0)
-        horizon = min(self._last_t[k] if now - self._last_wall[k] < QUIET_S else quiet
-                      for k in range(3))
-        while self._heap and (final or self._heap[0][0] <= horizon):
-            _, _, _, s, t_arrival = heapq.heappop(self._heap)
-            self._work.put((s, t_arrival))
-        if final:
+    def _watermark(self, k: int, now: float) -> float:
+        """Stream k's watermark (re-based s): every sample of it not yet taken in is stamped at
+        or after this."""
+        t0 = self._t0 or 0.0
+        w = self._last_t[k]  # each stream delivers in stamp order
+        src = self._streams[k] if k < len(self._streams) else None
+        if src is not None and src.pending == 0:
+            w = max(w, round(src.horizon - t0, 6))  # rounding is monotonic: still a bound
+        if now - self._last_wall[k] >= QUIET_S:
+            w = max(w, round(now - QUIET_S - t0, 6))
+        return w
+
+    def _release(self, final: bool = False) -> None:
+        """Hand the pipeline worker every queued sample that nothing still to come can precede
+        (or everything, at the end)."""
+        heap = self._heap
+        if heap and not final:
+            now = time.monotonic()
+            marks = [self._watermark(k, now) for k in range(3)]
+            while heap:
+                t, kind = heap[0][0], heap[0][1]
+                # The replay's order is (stamp, kind): a sample may go once every other
+                # stream's next sample is sure to come after it in that order.
+                if any(k != kind and (t, kind) >= (marks[k], k) for k in range(3)):
+                    break
+                _, _, _, s, t_read = heapq.heappop(heap)
+                self._work.put((s, t_read))
+        elif final:
+            while heap:
+                _, _, _, s, t_read = heapq.heappop(heap)
+                self._work.put((s, t_read))
             self._work.put(None)
 
     def _worker(self) -> None:
         """The pipeline, in time order, on its own thread: the marker refinement at start takes
-        seconds and must not stall the loop (or the sources' hand-over would fall behind the
-        reorder horizon)."""
+        seconds and must not stall the loop (or the sources' hand-over would fall behind)."""
+        self.pipeline.on_frame = self._on_frame
         while True:
             item = self._work.get()
             if item is None:
                 break
             if item[0] == "command":
-                self._run_command(item[1], item[2])  # type: ignore[misc]
+                self._run_command(item[1], item[2])
                 continue
-            s, t_arrival = item
+            s, t_read = item
+            self._t_read = t_read
+            self._fed += 1
+            self._last_t_fed = s.t
             for pose in self.pipeline.feed(s):
                 self._emit(pose)
             if isinstance(s, Frame):
-                quick = self.pipeline.quick_pose
-                if quick is not None:
-                    if self._calibrated_at is None:
-                        self._calibrated_at = time.monotonic()
-                    # Frames that queued up while the markers were being refined measure the
-                    # start-up, not the latency: count from those that arrived after it.
-                    steady = t_arrival >= self._calibrated_at
-                    self._show(quick, t_arrival if steady else None)
-            if isinstance(s, Frame) and self.viewer is not None and s.index % 5 == 0:
-                self._thumb = draw_detections(s.image, self.pipeline.last_detections)
+                self._frames_done += 1
         for pose in self.pipeline.finish():
             self._emit(pose)
         if self.cfg.record.checkpoint_s > 0:
             self._checkpoint()
+
+    def _on_frame(self, frame: Frame) -> None:
+        """The pipeline has found a frame's LEDs (worker thread): show its quick pose at once,
+        before the fusion and mapping work the frame triggers."""
+        p = self.pipeline
+        quick = p.quick_pose
+        if quick is not None:
+            if self._calibrated_at is None:
+                self._calibrated_at = time.monotonic()
+            # Frames read while the markers were being refined measure the start-up, not the
+            # latency: count from those read after it.
+            steady = self._t_read >= self._calibrated_at
+            self._show(quick, self._t_read if steady else None)
+        if self.viewer is not None and frame.index % 5 == 0:
+            self._thumb = draw_detections(frame.image, p.last_detections)
 
     def _emit(self, pose: Pose) -> None:
         """An exact pose (fused with the serial samples around its time): into poses.csv."""
@@ -172,32 +252,40 @@ class Daemon:
         if pose.status != "ok" or self.state.last_pose is None:
             self._show(pose, None)  # the display learns of gaps from the exact path
 
-    def _show(self, pose: Pose, t_arrival: float | None) -> None:
-        """A pose for the operator: the frame's quick pose as soon as its LEDs are found."""
+    def _show(self, pose: Pose, t_read: float | None) -> None:
+        """A pose for the operator (worker thread): on to the viewer, on our loop."""
         self.state.last_pose = pose
-        if t_arrival is not None:
-            lat = self.state.latency_ms
-            lat.append(1e3 * (time.monotonic() - t_arrival))
-            del lat[:-2000]
+        if self.viewer is not None:
+            self.loop.call_soon_threadsafe(self._shown, pose, t_read)
+        else:
+            self._shown(pose, t_read)
+
+    def _shown(self, pose: Pose, t_read: float | None) -> None:
+        """The pose reaches the viewer's server (or, headless, the operator's callback); the
+        latency of a steady frame ends here."""
+        if self.viewer is not None:
+            self.viewer.update_pose(pose)
         if self.on_pose is not None:
             self.on_pose(pose)
+        if t_read is not None:
+            lat = self.state.latency_ms
+            lat.append(1e3 * (time.monotonic() - t_read))
+            del lat[:-100_000]
 
-    async def _consume(self) -> None:
-        period = 0.02
+    async def _quiet_check(self) -> None:
+        """Apply the quiet rule now and then (arrivals and horizons release everything else)."""
         last = time.monotonic()
         while True:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), period)
-            self._wake.clear()
+            await asyncio.sleep(QUIET_CHECK_S)
             now = time.monotonic()
-            lagged = now - last > 2 * period
+            lagged = now - last > 2 * QUIET_CHECK_S
             last = now
             if lagged:
                 # The loop was held up: samples the readers handed over meanwhile may still be
-                # queued behind us. Let them in before deciding what is old enough.
+                # queued behind us. Let them in before the quiet rule judges the silence.
                 await asyncio.sleep(0)
                 continue
-            self._release(final=False)
+            self._release()
 
     # ---------------------------------------------------------------- viewer
     def _start_viewer(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -211,35 +299,42 @@ class Daemon:
         viewer = self.viewer
         self.pipeline.mapper.on_points = lambda xyz, i: loop.call_soon_threadsafe(
             viewer.add_points, xyz, i)
-        self.on_pose = lambda pose: loop.call_soon_threadsafe(viewer.update_pose, pose)
-        viewer.on_control("pause_map", lambda on: self._command("pause", on))
-        viewer.on_control("clear_map", lambda: self._command("clear", None))
+        viewer.on_control("pause_map", lambda on: self._command("pause_map", on))
+        viewer.on_control("clear_map", lambda: self._command("clear_map", None))
+        viewer.on_control("threshold", lambda v: self._command("threshold", v))
         viewer.on_control("export_ply", lambda: self._command("export", None))
 
     def _command(self, what: str, arg: Any) -> None:
-        """A viewer control: carried out by the pipeline thread between two samples (the map is
-        only ever touched from there)."""
-        self._work.put(("command", what, arg))  # type: ignore[arg-type]
+        """A viewer control (on our loop): carried out by the pipeline thread between two
+        samples (the map is only ever touched from there)."""
+        self._work.put(("command", what, arg))
 
     def _run_command(self, what: str, arg: Any) -> None:
-        mapper = self.pipeline.mapper
-        if what == "pause":
-            mapper.paused = bool(arg)
-        elif what == "clear":
-            mapper.clear()
-            if self.viewer is not None:
-                self.loop.call_soon_threadsafe(self.viewer.clear_points)
-        elif what == "checkpoint":
+        """A map control, on the worker thread: applied, and recorded where it was applied so
+        the replay applies it there too (see :mod:`evls.record`)."""
+        p = self.pipeline
+        if what == "checkpoint":
             self._checkpoint()
-        elif what == "export":
+            return
+        if what == "export":
+            what, arg = "flush_map", None  # what an export does to the map
+        value = 0.0 if arg is None else float(arg)
+        try:
+            p.control(what, value)
+        except ValueError as exc:
+            logger.warning("viewer control ignored: %s", exc)
+            return
+        self.loop.call_soon_threadsafe(self.recorder.control, self._fed, self._last_t_fed, what,
+                                       value)
+        if what == "clear_map" and self.viewer is not None:
+            self.loop.call_soon_threadsafe(self.viewer.clear_points)
+        if what == "flush_map":
             assert self.state.folder is not None
-            try:  # a name from a client stays inside the recording folder
-                path = safe_output_path(self.state.folder, arg or "cloud.ply", (".ply",))
-            except UnsafePathError as exc:
-                logger.warning("export refused: %s", exc)
-                return
-            path.parent.mkdir(parents=True, exist_ok=True)
-            n = mapper.write_ply(path)
+            # The name is ours, never a client's, and stays inside the recording folder.
+            path = safe_output_path(self.state.folder, f"cloud-at-{self._last_t_fed:.0f}s.ply",
+                                    (".ply",))
+            n = p.mapper.write_ply(path)
+            self._exported = f"{n} points → {path.name}"
             logger.info("exported %d points to %s", n, path)
 
     def _checkpoint(self) -> None:
@@ -271,14 +366,16 @@ class Daemon:
         out = {
             "fix": "calibrating" if p.fusion is None else f"lost (camera {fault})" if fault
             else (pose.status if pose else "–"),
-            "frames": str(c.frames),
+            "frames (shed)": f"{c.frames} ({st.frames_shed})",
             "latency (ms)": f"{lat[len(lat) // 2]:.0f} / p99 {lat[int(len(lat) * .99)]:.0f}"
             if lat else "–",
             "serial ok / bad": f"{c.serial_ok} / {c.serial_bad}",
             "sonar ok / bad / reconnects": f"{p.mapper.parser.packets_ok} / "
             f"{p.mapper.parser.bad_packets} / {src['sonar'].counters.get('reconnects', 0)}",
-            "map points": str(p.mapper.map.n_voxels),
+            "map voxels": str(p.mapper.voxels_seen),
         }
+        if self._exported:
+            out["export"] = self._exported
         if pose is not None and pose.status != "lost":
             out["depth (m)"] = f"{-pose.z:.3f}"
             out["yaw (deg)"] = f"{np.degrees(pose.yaw):.1f}"
@@ -332,21 +429,27 @@ class Daemon:
         folder = new_dive_folder(Path(cfg.record.dir))
         self.state.folder = folder
         self.state.started = time.monotonic()
-        self.recorder = Recorder(folder, cfg, cfg.camera.fps)
+        self.recorder = RecorderThread(Recorder(folder, cfg, cfg.camera.fps))
         self.poses = PosesWriter(folder / "poses.csv")
         self.pipeline = Pipeline(cfg, self.calib)
         self.state.pipeline = self.pipeline
         camera, serial, sonar = open_sources(cfg)
         self.state.sources = {"camera": camera, "serial": serial, "sonar": sonar}
+        self._streams = [camera, serial, sonar]
+        for src in self._streams:
+            src.on_advance = self._release
         self.loop = loop
         if cfg.viewer.enabled:
             self._start_viewer(loop)
         worker = threading.Thread(target=self._worker, name="evls-pipeline", daemon=True)
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(GIL_SWITCH_S)
         worker.start()
         try:
             async with camera, serial, sonar, asyncio.TaskGroup() as tg:
                 workers = [tg.create_task(self._pump(s)) for s in (camera, serial, sonar)]
-                workers += [tg.create_task(self._consume()), tg.create_task(self._flusher())]
+                workers += [tg.create_task(self._quiet_check()),
+                            tg.create_task(self._flusher())]
                 if self.viewer is not None:
                     workers.append(tg.create_task(self._viewer_ticker()))
                 if ready is not None:
@@ -363,8 +466,12 @@ class Daemon:
             self._release(final=True)
             while worker.is_alive():  # polled: to_thread would leave an executor thread
                 await asyncio.sleep(0.01)
+            await asyncio.sleep(0)  # what the worker handed to the loop (controls) runs first
+            sys.setswitchinterval(switch)
             self.poses.close()
-            self.recorder.close()
+            self.recorder.begin_close()
+            while self.recorder.alive:  # polled, so the loop (and the viewer) keep running
+                await asyncio.sleep(0.01)
             if self.viewer is not None:
                 await self.viewer.aclose()
         products = self.pipeline.write_outputs(folder)
@@ -374,6 +481,7 @@ class Daemon:
         summary["sources"] = {k: {"status": s.status, **s.counters}
                               for k, s in self.state.sources.items()}
         lat = sorted(self.state.latency_ms)
+        summary["frames_shed"] = self.state.frames_shed
         summary["timings"] = {
             "wall_s": round(time.monotonic() - self.state.started, 3),
             "frame_to_pose_ms_p50": round(lat[len(lat) // 2], 2) if lat else None,

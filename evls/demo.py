@@ -5,7 +5,9 @@
 2. Stands its devices up with the emulator: a pty for the serial line and an 831L TCP head on
    127.0.0.1 (the camera is the dive's video, played at its recorded pace).
 3. Runs the daemon against them exactly as against hardware (``evls run``), recording into
-   ``<cache>/recordings/``, and prints where to look.
+   ``<cache>/recordings/``, and prints where to look. The dive loops (the emulator and the
+   video start again together every :func:`~evls.divefiles.loop_period_s`), so the demo runs
+   until Ctrl-C or ``duration_s``.
 """
 
 from __future__ import annotations
@@ -49,30 +51,33 @@ def demo_dive(simulate: Callable[[Path], Any]) -> tuple[Path, bool]:
     return folder, False
 
 
-def demo_config(dive: Path, endpoints: Endpoints) -> Config:
-    """The daemon's config for the emulated devices of ``dive``."""
+def demo_config(dive: Path, endpoints: Endpoints, viewer_port: int = 8080) -> Config:
+    """The daemon's config for the emulated devices of ``dive`` (viewer on ``viewer_port``;
+    0 = any free one)."""
     base = load_config(dive / "config.toml")
     data = base.model_dump()
-    data["camera"] = {"source": "file", "file": str(dive / "camera.avi")}
+    data["camera"] = {"source": "file", "file": str(dive / "camera.avi"), "loop": True}
     data["serial"] = {"source": "live", "device": endpoints.serial}
     data["sonar"].update({"source": "live", "device": endpoints.sonar})
     data["calibration"] = {"dir": str(dive / "calib")}
     data["record"] = {"enabled": True, "dir": str(cache_dir() / "recordings")}
-    data["viewer"] = {"host": "127.0.0.1", "port": 8080}
+    data["viewer"] = {"host": "127.0.0.1", "port": viewer_port}
     return Config.model_validate(data)
 
 
 async def run_demo(dive: Path, duration_s: float | None,
-                   ready: Callable[[RunState, Endpoints], None] | None = None) -> dict[str, Any]:
-    """Emulate the dive's devices and run the daemon against them."""
-    emulator = DiveEmulator(dive, sonar_port=0)
+                   ready: Callable[[RunState, Endpoints], None] | None = None,
+                   viewer_port: int = 8080) -> dict[str, Any]:
+    """Emulate the dive's devices and run the daemon against them, until ``duration_s`` (s)
+    or Ctrl-C / SIGTERM (the dive loops)."""
+    emulator = DiveEmulator(dive, sonar_port=0, loop=True)
     got: asyncio.Future[Endpoints] = asyncio.get_running_loop().create_future()
     stop_emulator = asyncio.Event()
     start = asyncio.Event()
     emu_task = asyncio.create_task(emulator.run(got.set_result, stop_emulator, start))
     try:
         endpoints = await asyncio.wait_for(got, 10)
-        cfg = demo_config(dive, endpoints)
+        cfg = demo_config(dive, endpoints, viewer_port)
         daemon = Daemon(cfg)
 
         def on_ready(state: RunState) -> None:
@@ -80,9 +85,7 @@ async def run_demo(dive: Path, duration_s: float | None,
             if ready is not None:
                 ready(state, endpoints)
 
-        limit = DEMO_DURATION_S + 1.0 if duration_s is None else min(duration_s,
-                                                                    DEMO_DURATION_S + 1.0)
-        summary = await daemon.run(duration_s=limit, ready=on_ready)
+        summary = await daemon.run(duration_s=duration_s, ready=on_ready)
     finally:
         stop_emulator.set()
         await emu_task

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -122,6 +123,9 @@ class Pipeline:
         self.tracker = LedTracker(expect=self._expect)
         self.last_detections: Detections | None = None
         self.quick_pose: Pose | None = None
+        #: Called with each frame as soon as its LEDs are found and :attr:`quick_pose` is set,
+        #: before the fusion and mapping work the frame triggers (the live display's hook).
+        self.on_frame: Callable[[Frame], None] | None = None
         self.refined_markers: list[MarkerSpec] = []
         self.fit: CameraFit | None = None
         self.fusion: Fusion | None = None
@@ -233,6 +237,8 @@ class Pipeline:
         det = self.tracker.detect(frame.t, frame.image)
         self.last_detections = det
         self.quick_pose = self._quick_pose(frame.t, det)
+        if self.on_frame is not None:
+            self.on_frame(frame)
         self._pending.append(_Pending(
             frame.t,
             None if det.red is None else det.red.px,
@@ -296,6 +302,36 @@ class Pipeline:
         if final and fusion is not None:
             self.mapper.place(fusion.pose_at)
         return out
+
+    # ---------------------------------------------------------------- operator controls
+    CONTROLS = ("pause_map", "clear_map", "threshold", "flush_map")
+
+    def control(self, name: str, value: float | None = None) -> None:
+        """Apply one of the viewer's map controls, between two samples.
+
+        ``pause_map`` (value 1/0), ``clear_map``, ``threshold`` (0–255: the echo threshold for
+        beams from now on), ``flush_map`` (what an export does to the map: merge what is
+        staged). The daemon records each with the stamp of the sample fed just before it, and
+        the replay applies it at the same place, so a run with controls still replays to the
+        same cloud.
+
+        Raises:
+            ValueError: Unknown control or bad value.
+        """
+        m = self.mapper
+        if name == "pause_map":
+            m.set_paused(bool(value))
+        elif name == "clear_map":
+            m.clear()
+        elif name == "threshold":
+            if value is None:
+                raise ValueError("threshold needs a value")
+            m.set_threshold(value)
+        elif name == "flush_map":
+            m.flush()
+            m.map.flush()
+        else:
+            raise ValueError(f"unknown control {name!r}; one of {', '.join(self.CONTROLS)}")
 
     def write_outputs(self, out: Path) -> dict[str, Any]:
         """The end-of-run products beside poses.csv: cloud.ply, debris.json, debris.png."""

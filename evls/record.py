@@ -1,7 +1,10 @@
 """The recorder: every raw input of a live run, as it arrives, into a dive folder (§4).
 
 ``camera.avi`` (the camera's own JPEG bytes, unchanged) + ``camera.csv``, ``serial.log``,
-``sonar.bin`` and ``dive.toml`` with the settings in force. :meth:`Recorder.flush` is called at
+``sonar.bin``, ``dive.toml`` with the settings in force, and ``controls.log``: the operator's map
+controls, one per line, ``<n> <t> <name> <value>`` — applied after the first ``n`` samples of
+the run in time order (the order the replay merges them in; ``t`` is the stamp of the n-th, for
+people), so that ``evls replay`` applies them at the same place. :meth:`Recorder.flush` is called at
 least once a second by the daemon, so a crash loses at most the last second; every file stays
 readable up to its last flush (the AVI header is rewritten at each flush).
 """
@@ -9,8 +12,11 @@ readable up to its last flush (the AVI header is rewritten at each flush).
 from __future__ import annotations
 
 import datetime as dt
+import logging
+import queue
+import threading
 from pathlib import Path
-from typing import BinaryIO, TextIO
+from typing import Any, BinaryIO, TextIO
 
 from evls import __version__
 from evls.config import Config, config_to_toml
@@ -52,6 +58,7 @@ class Recorder:
         self._csv.write("frame,t\n")
         self._serial: BinaryIO = open(self.folder / "serial.log", "wb")  # noqa: SIM115
         self._sonar: BinaryIO = open(self.folder / "sonar.bin", "wb")  # noqa: SIM115
+        self._controls: TextIO = open(self.folder / "controls.log", "w")  # noqa: SIM115
         self.frames = self.lines = self.chunks = 0
 
     def frame(self, f: Frame) -> None:
@@ -73,16 +80,86 @@ class Recorder:
         self._sonar.write(format_sonar_record(c.t, c.data))
         self.chunks += 1
 
+    def control(self, n: int, t: float, name: str, value: float) -> None:
+        """Record one map control, applied after the first ``n`` samples (the n-th stamped
+        ``t``)."""
+        self._controls.write(f"{n} {t:.6f} {name} {value!r}\n")
+
     def flush(self) -> None:
         """Everything received so far reaches the OS (called ≥ 1 Hz)."""
         if self._video is not None:
             self._video.flush()
-        for f in (self._csv, self._serial, self._sonar):
+        for f in (self._csv, self._serial, self._sonar, self._controls):
             f.flush()
 
     def close(self) -> None:
         """Finish the files."""
         if self._video is not None:
             self._video.close()
-        for f in (self._csv, self._serial, self._sonar):
+        for f in (self._csv, self._serial, self._sonar, self._controls):
             f.close()
+
+
+logger = logging.getLogger(__name__)
+
+
+class RecorderThread:
+    """A :class:`Recorder` whose writes happen on a thread of their own, in call order.
+
+    The daemon's loop must not block on the disk: a ``write()`` into the page cache is quick
+    until the kernel throttles a process that dirties pages faster than they are written back
+    (another program writing big files is enough), and then it blocks for tens of ms. Here the
+    loop only queues; the samples are immutable, so nothing is copied.
+
+    Same methods as :class:`Recorder`; :meth:`close` finishes the files and joins the thread.
+    """
+
+    def __init__(self, recorder: Recorder) -> None:
+        self.recorder = recorder
+        self.folder = recorder.folder
+        self._q: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="evls-recorder", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while (item := self._q.get()) is not None:
+            name, args = item
+            try:
+                getattr(self.recorder, name)(*args)
+            except Exception:  # a full disk must not kill the run: log, carry on
+                logger.exception("recorder: %s failed", name)
+        self.recorder.close()
+
+    def frame(self, f: Frame) -> None:
+        """Queue one frame."""
+        self._q.put(("frame", (f,)))
+
+    def line(self, line: Line) -> None:
+        """Queue one serial line."""
+        self._q.put(("line", (line,)))
+
+    def chunk(self, c: Chunk) -> None:
+        """Queue one sonar read."""
+        self._q.put(("chunk", (c,)))
+
+    def control(self, n: int, t: float, name: str, value: float) -> None:
+        """Queue one map control (see :meth:`Recorder.control`)."""
+        self._q.put(("control", (n, t, name, value)))
+
+    def flush(self) -> None:
+        """Queue a flush of everything queued before it."""
+        self._q.put(("flush", ()))
+
+    def begin_close(self) -> None:
+        """Queue the end: what is queued is written, then the files are finished."""
+        self._q.put(None)
+
+    @property
+    def alive(self) -> bool:
+        """Whether the thread is still writing."""
+        return self._thread.is_alive()
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Write what is queued, finish the files, and join the thread."""
+        self.begin_close()
+        self._thread.join(timeout_s)

@@ -2,13 +2,16 @@
 
 Writes ``poses.csv`` (one row per frame) and ``summary.json`` (INTERFACES.md §7) into the output
 folder. The dive's inputs are taken from the folder whatever the config's sources say; the rest of
-the config (vehicle, water, pose method) applies.
+the config (vehicle, water, pose method) applies. A recorded live run's ``controls.log`` (the
+operator's map controls) is applied where the live run applied it, so the cloud comes out the
+same too.
 """
 
 from __future__ import annotations
 
 import platform
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +22,8 @@ import numpy as np
 from evls import __version__
 from evls.calibration import load_calibration
 from evls.config import Config
+from evls.divefiles import read_controls_log
+from evls.fusion import Pose
 from evls.outputs import PosesWriter, write_json_atomic
 from evls.pipeline import Pipeline
 from evls.samples import Frame
@@ -36,18 +41,40 @@ class ReplayResult:
 
 
 def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool = False,
-           progress: Any = None) -> ReplayResult:
-    """Run the pipeline over ``dive`` into ``out`` (created)."""
+           progress: Any = None, on_pipeline: Callable[[Pipeline], None] | None = None,
+           on_pose: Callable[[Pose], None] | None = None) -> ReplayResult:
+    """Run the pipeline over ``dive`` into ``out`` (created).
+
+    Args:
+        dive: The dive folder.
+        calib_dir: Its calibration folder.
+        cfg: The settings (sources ignored: the dive's files are read).
+        out: The output folder.
+        realtime: Pace the samples as recorded (else as fast as the machine allows).
+        progress: Called with 1 for every frame.
+        on_pipeline: Called once with the pipeline before the first sample (to attach hooks,
+            as :mod:`evls.replay_view` does); on this thread.
+        on_pose: Called with every pose row as it is written; on this thread.
+    """
     calib = load_calibration(calib_dir)
     reader = DiveReader(dive)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pipeline = Pipeline(cfg, calib)
+    if on_pipeline is not None:
+        on_pipeline(pipeline)
     writer = PosesWriter(out / "poses.csv")
+    controls = read_controls_log(dive / "controls.log")
+    if controls.problem:
+        reader.problems.add("controls.log", controls.bad, controls.problem)
+    pending = sorted(controls.rows, key=lambda c: c[0])  # stable: file order among equals
     t_wall0 = time.perf_counter()
     t_data0: float | None = None
     try:
-        for sample in reader.samples():
+        for n, sample in enumerate(reader.samples()):
+            while pending and pending[0][0] <= n:  # applied after the first n samples
+                _, _, name, value = pending.pop(0)
+                pipeline.control(name, value)
             if realtime:
                 if t_data0 is None:
                     t_data0 = sample.t
@@ -56,10 +83,16 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
                     time.sleep(wait)
             for pose in pipeline.feed(sample):
                 writer.write(pose)
+                if on_pose is not None:
+                    on_pose(pose)
             if progress is not None and isinstance(sample, Frame):
                 progress(1)
+        for _, _, name, value in pending:
+            pipeline.control(name, value)
         for pose in pipeline.finish():
             writer.write(pose)
+            if on_pose is not None:
+                on_pose(pose)
     finally:
         writer.close()
     products = pipeline.write_outputs(out)

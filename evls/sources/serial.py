@@ -1,8 +1,9 @@
 """Serial sources: the vehicle's depth + IMU line, live through pyserial or from a ``serial.log``.
 
 * :class:`LiveSerial` — a reader thread over ``serial.serial_for_url(device, baudrate,
-  timeout=0.1)``, so ``/dev/ttyUSB0``, a pty path, ``socket://host:port``, ``loop://`` and
-  ``spy://…`` all work. Bytes → :class:`~evls.wire.nmea.LineSplitter` → ``Line(t, raw)``: whole
+  timeout=0.005)``, so ``/dev/ttyUSB0``, a pty path, ``socket://host:port``, ``loop://`` and
+  ``spy://…`` all work (the short timeout lets a quiet line advance the source's ``horizon``).
+  Bytes → :class:`~evls.wire.nmea.LineSplitter` → ``Line(t, raw)``: whole
   lines, CR/LF stripped, anything else exactly as received (garbage and over-long lines included:
   judging them is the NMEA parser's job, and it counts them). Faults: the device cannot be
   opened, or vanishes mid-stream (pyserial raises ``SerialException``/``OSError``: USB adapter
@@ -41,7 +42,7 @@ import serial
 from evls.divefiles import read_serial_log
 from evls.samples import Line
 from evls.sources.base import (
-    POLL_S,
+    HEARTBEAT_S,
     Backoff,
     Overflow,
     PlaybackClock,
@@ -55,6 +56,8 @@ __all__ = ["FileSerial", "LiveSerial"]
 logger = logging.getLogger(__name__)
 
 _WRITE_TIMEOUT_S = 1.0
+_NO_DATA = "device reports readiness to read but returned no data"
+_SPURIOUS_MAX = 20  # in a row, without data: then the device is taken for lost
 _PTY_DIR = "/dev/pts/"
 
 
@@ -94,11 +97,13 @@ class LiveSerial(ThreadedSource[Line]):
 
     Counters: ``lines`` (complete lines read), ``bytes``, ``dropped`` (lines that found the
     queue full), ``open_failures``, ``disconnects`` (the device vanished while open),
+    ``spurious_wakeups`` (readable, then nothing: a pty quirk, not a disconnect),
     ``reconnects`` (successful opens after the first), ``stalls`` (quiet gaps longer than
     ``stall_s`` that ended).
     """
 
-    COUNTERS = ("lines", "bytes", "open_failures", "disconnects", "reconnects")
+    COUNTERS = ("lines", "bytes", "open_failures", "disconnects", "reconnects",
+                "spurious_wakeups")
 
     def __init__(
         self,
@@ -178,7 +183,7 @@ class LiveSerial(ThreadedSource[Line]):
                 if refused is not None:
                     raise OSError(refused)
                 name = _DeviceName.of(self.device)
-                port = serial.serial_for_url(self.device, self.baudrate, timeout=POLL_S,
+                port = serial.serial_for_url(self.device, self.baudrate, timeout=HEARTBEAT_S,
                                              write_timeout=_WRITE_TIMEOUT_S)
             except (serial.SerialException, OSError, ValueError) as exc:
                 # ValueError is a malformed URL: retrying will not fix it, but a live source never
@@ -203,19 +208,37 @@ class LiveSerial(ThreadedSource[Line]):
             why = "closed"
             lost = False
             try:
+                spurious = 0
                 while not self._stopping():
-                    # Block for the first byte (≤ 0.1 s), then take whatever else is waiting, so
+                    # Block for the first byte (≤ 5 ms), then take whatever else is waiting, so
                     # the stamp is taken as soon as the line's last byte is in.
-                    data = port.read(port.in_waiting or 1)
+                    try:
+                        data = port.read(port.in_waiting or 1)
+                    except serial.SerialException as exc:
+                        # A pty (the emulator's, a socat link) may report itself readable and
+                        # then return nothing: pyserial calls that a lost device. A device that
+                        # is really gone says so every time (or fails with EIO); a wake-up
+                        # that is followed by data again was spurious.
+                        if not str(exc).startswith(_NO_DATA) or spurious >= _SPURIOUS_MAX:
+                            raise
+                        spurious += 1
+                        self.counters["spurious_wakeups"] += 1
+                        continue
                     t = time.monotonic()
                     if not data:
+                        # Nothing came: any line still to come is stamped later than t. Said
+                        # every 5 ms, so a silent vehicle does not hold the camera's frames
+                        # back in the daemon's reorder buffer.
+                        self._advance(t)
                         continue
+                    spurious = 0
                     self._mark_data(t)
                     self.counters["bytes"] += len(data)
                     for raw in splitter.feed(data):
                         self.counters["lines"] += 1
                         if not self._emit(Line(t, raw)):
                             return
+                    self._advance(t)  # also after a partial line: its stamp will be later
             except (serial.SerialException, OSError) as exc:
                 lost = True
                 why = f"device lost: {exc}"
@@ -280,6 +303,7 @@ class FileSerial(ThreadedSource[Line]):
         self._set_status("playing")
         for t_rec, raw in loaded.rows:
             t = self.clock.to_run(t_rec)
+            self._advance(t)  # the next line is stamped t: nothing earlier is coming
             if self._sleep_until(t):
                 return
             self.counters["lines"] += 1
