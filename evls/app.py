@@ -7,6 +7,13 @@ recording's clock starts at 0 and rounded to the microsecond the files keep, and
 to the pipeline in time order (stream order breaking ties, exactly as the replay merges them):
 so the recording replays to the same poses, bit for bit.
 
+The calibration page (:mod:`evls.webapp`) is served from the same loop; the daemon is its
+:class:`~evls.webapp.CalibrationHost`: it hands the page every frame, and a saved calibration
+goes to the pipeline thread as a command, carried out between two samples
+(:meth:`Pipeline.set_markers`), so the next frame is localised with it. The daemon starts with
+an uncalibrated ``markers.toml`` too (a new tank): frames are then ``lost`` and the panel says
+so until the markers are clicked.
+
 Shutdown (Ctrl-C, SIGTERM, ``duration_s``, or the ``stop`` event): the sources are closed, the
 buffer drained, the last frames fused, and ``summary.json`` written; no thread is left behind.
 """
@@ -29,9 +36,11 @@ from typing import Any
 import numpy as np
 
 from evls import __version__
-from evls.calibration import load_calibration
+from evls.calibration import Calibration, load_calibration
 from evls.config import Config
 from evls.fusion import Pose
+from evls.optics.camera_fit import CameraFitError
+from evls.optics.markers import MarkerSpec
 from evls.outputs import PosesWriter, write_json_atomic
 from evls.pipeline import Pipeline
 from evls.record import Recorder, new_dive_folder
@@ -40,6 +49,7 @@ from evls.sources.base import Source
 from evls.sources.factory import open_sources
 from evls.video import decode_jpeg, encode_jpeg
 from evls.vision.draw import draw_detections
+from evls.webapp import CalibrationPage, WebServer, make_app
 
 logger = logging.getLogger(__name__)
 
@@ -65,6 +75,7 @@ class RunState:
     pipeline: Pipeline | None = None
     latency_ms: list[float] = field(default_factory=list)
     viewer_url: str | None = None
+    page_url: str | None = None
 
 
 class Daemon:
@@ -72,7 +83,12 @@ class Daemon:
 
     def __init__(self, cfg: Config, *, on_pose: Callable[[Pose], None] | None = None) -> None:
         self.cfg = cfg
-        self.calib = load_calibration(Path(cfg.calibration.dir))
+        self.calib = load_calibration(Path(cfg.calibration.dir), require_pixels=False)
+        if not self.calib.complete:
+            logger.warning("%s: markers not clicked yet: open the calibration page to calibrate",
+                           self.calib.markers_path)
+        self.page = CalibrationPage(self, cfg.web, cfg.tank, cfg.water.refractive_index)
+        self.web: WebServer | None = None
         self.state = RunState()
         self.on_pose = on_pose
         self._heap: list[tuple[float, int, int, Sample, float]] = []
@@ -98,6 +114,7 @@ class Daemon:
             assert image is not None
             s = Frame(t, s.index, image, jpeg)
             self.recorder.frame(s)
+            self.page.add_frame(s)
         elif isinstance(s, Line):
             s = Line(t, s.raw)
             self.recorder.line(s)
@@ -141,7 +158,10 @@ class Daemon:
             if item is None:
                 break
             if item[0] == "command":
-                self._run_command(item[1], item[2])  # type: ignore[misc]
+                try:
+                    self._run_command(item[1], item[2])  # type: ignore[misc]
+                except Exception:  # a control must never stop the pipeline
+                    logger.exception("command %r failed", item[1])
                 continue
             s, t_arrival = item
             for pose in self.pipeline.feed(s):
@@ -199,9 +219,10 @@ class Daemon:
         from evls.viewer import Viewer
 
         cfg = self.cfg
+        links = {"Calibration page": self.state.page_url} if self.state.page_url else None
         self.viewer = Viewer(cfg.viewer, tank_radius_m=cfg.tank.radius_m,
                              tank_depth_m=cfg.tank.depth_m, loop=loop,
-                             threshold=cfg.map.threshold)
+                             threshold=cfg.map.threshold, links=links)
         self.state.viewer_url = self.viewer.url
         viewer = self.viewer
         self.pipeline.mapper.on_points = lambda xyz, i: loop.call_soon_threadsafe(
@@ -218,7 +239,15 @@ class Daemon:
 
     def _run_command(self, what: str, arg: Any) -> None:
         mapper = self.pipeline.mapper
-        if what == "pause":
+        if what == "markers":
+            try:
+                fit = self.pipeline.set_markers(arg)
+            except CameraFitError as exc:  # the page fitted them already: should not happen
+                logger.error("new calibration not used: %s", exc)
+                return
+            logger.info("new calibration in use (version %d, RMS %.3f px)",
+                        self.pipeline.calibration_version, fit.rms_px)
+        elif what == "pause":
             mapper.paused = bool(arg)
         elif what == "clear":
             mapper.clear()
@@ -229,6 +258,31 @@ class Daemon:
             n = mapper.write_ply(self.state.folder / "cloud.ply")
             logger.info("exported %d points to %s", n, self.state.folder / "cloud.ply")
 
+    # ---------------------------------------------------------------- calibration page host
+    def current_calibration(self) -> Calibration:
+        """The calibration in use (or, after a save, about to be)."""
+        return self.calib
+
+    def apply_markers(self, markers: list[MarkerSpec]) -> None:
+        """The page saved new markers: the pipeline takes them between two samples."""
+        self.calib = Calibration(self.calib.lens, list(markers), self.calib.source)
+        self._command("markers", list(markers))
+
+    def page_status(self) -> dict[str, Any]:
+        """What the page shows of the run."""
+        p = self.state.pipeline
+        return {"fix": self._fix_status(),
+                "calibration_version": 0 if p is None else p.calibration_version,
+                "viewer_url": self.state.viewer_url}
+
+    def _fix_status(self) -> str:
+        p, pose = self.state.pipeline, self.state.last_pose
+        if p is None:
+            return "starting"
+        if p.fusion is None:
+            return "calibrating" if self.calib.complete else "not calibrated"
+        return pose.status if pose else "–"
+
     def _panel(self) -> dict[str, str]:
         p, st = self.pipeline, self.state
         pose = st.last_pose
@@ -236,7 +290,7 @@ class Daemon:
         lat = sorted(st.latency_ms[-300:])
         src = st.sources
         out = {
-            "fix": "calibrating" if p.fusion is None else (pose.status if pose else "–"),
+            "fix": self._fix_status(),
             "frames": str(c.frames),
             "latency (ms)": f"{lat[len(lat) // 2]:.0f} / p99 {lat[int(len(lat) * .99)]:.0f}"
             if lat else "–",
@@ -254,14 +308,16 @@ class Daemon:
 
     async def _viewer_ticker(self) -> None:
         assert self.viewer is not None
-        shown_markers = False
+        shown_version = 0
         while True:
             await asyncio.sleep(0.1)
             p = self.pipeline
-            if not shown_markers and p.fit is not None:
+            # The markers and camera of each calibration, once (the page may save a new one).
+            version, fit = p.calibration_version, p.fit
+            if version != shown_version and fit is not None:
                 self.viewer.set_markers([m for m in p.refined_markers if m.pixel is not None])
-                self.viewer.set_camera(p.fit.camera)
-                shown_markers = True
+                self.viewer.set_camera(fit.camera)
+                shown_version = version
             self.viewer.set_status(self._panel())
             thumb = self._thumb
             if thumb is not None:
@@ -294,8 +350,15 @@ class Daemon:
         camera, serial, sonar = open_sources(cfg)
         self.state.sources = {"camera": camera, "serial": serial, "sonar": sonar}
         self.loop = loop
-        if cfg.viewer.enabled:
-            self._start_viewer(loop)
+        self.web = await WebServer.start(make_app(self.page), cfg.web.host, cfg.web.port)
+        self.state.page_url = self.web.url
+        logger.info("calibration page at %s (bound to %s)", self.web.url, cfg.web.host)
+        try:
+            if cfg.viewer.enabled:
+                self._start_viewer(loop)
+        except BaseException:
+            await self.web.stop()
+            raise
         worker = threading.Thread(target=self._worker, name="evls-pipeline", daemon=True)
         worker.start()
         try:
@@ -320,6 +383,7 @@ class Daemon:
                 await asyncio.sleep(0.01)
             self.poses.close()
             self.recorder.close()
+            await self.web.stop()
             if self.viewer is not None:
                 await self.viewer.aclose()
         products = self.pipeline.write_outputs(folder)

@@ -177,10 +177,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
               f"{endpoints.camera}", flush=True)
         print(f"recording into {state.folder}", flush=True)
         if state.viewer_url:
-            print(f"viewer: {state.viewer_url}   (the calibration page is not yet available)",
-                  flush=True)
+            print(f"viewer: {state.viewer_url}", flush=True)
+        if state.page_url:
+            print(f"calibration page: {state.page_url}", flush=True)
 
-    summary = asyncio.run(run_demo(dive, args.duration, ready))
+    from evls.webapp import WebError
+
+    try:
+        summary = asyncio.run(run_demo(dive, args.duration, ready))
+    except WebError as exc:
+        raise UsageError(str(exc)) from None
     print(_describe_run(summary))
     print(f"replay it with: evls replay {summary['recording']} --calib {dive / 'calib'} "
           f"--config {dive / 'config.toml'} --out OUT")
@@ -196,12 +202,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     from evls.calibration import CalibrationError
     from evls.config import load_config
     from evls.sources.base import SourceError
+    from evls.webapp import WebError
 
     cfg = load_config(args.config)
     try:
         daemon = Daemon(cfg)
         summary = asyncio.run(daemon.run(duration_s=args.duration, ready=_print_ready))
-    except (CalibrationError, SourceError) as exc:
+    except (CalibrationError, SourceError, WebError) as exc:
         raise UsageError(str(exc)) from None
     print(_describe_run(summary))
     return 0
@@ -211,6 +218,8 @@ def _print_ready(state: RunState) -> None:
     print(f"recording into {state.folder}", flush=True)
     if state.viewer_url:
         print(f"viewer: {state.viewer_url}", flush=True)
+    if state.page_url:
+        print(f"calibration page: {state.page_url}", flush=True)
 
 
 def _describe_run(summary: dict) -> str:  # type: ignore[type-arg]

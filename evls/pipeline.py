@@ -9,6 +9,13 @@ up with the frame's time (a depth and an attitude sample stamped after it) or, f
 :attr:`Pipeline.max_wait_s` of newer data has gone by. So every frame is fused with depth and
 attitude *interpolated* at its own time rather than held from up to 50 ms before — at 0.25 m/s
 of descent that is the difference between 1 mm and 12 mm.
+
+Calibration: with every marker clicked, the marker centres are refined over the first frames and
+the camera fitted (:meth:`Pipeline._calibrate`); until then frames wait. Without (a new tank,
+``markers.toml`` not clicked yet) the pipeline is *uncalibrated*: frames get status ``lost`` as
+they come due and the serial line is kept only for the last seconds. :meth:`Pipeline.set_markers`
+(the calibration page's save, carried out between two samples) swaps a new calibration in at any
+time: the next frame is localised with it.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from evls.mapping.beams import SonarMount
 from evls.mapping.debris import DebrisSettings
 from evls.mapping.mapper import MapSettings, SonarMapper
 from evls.optics.camera import RefractiveCamera
-from evls.optics.camera_fit import CameraFit
+from evls.optics.camera_fit import CameraFit, fit_camera
 from evls.optics.cube import CubeLocalizer
 from evls.optics.disc import MarkerAverager
 from evls.optics.led_pose import solve_pose, solve_position_one_led
@@ -114,6 +121,9 @@ class Pipeline:
     """Tracker + fusion + sonar mapper behind one ``feed``."""
 
     max_wait_s = 0.15
+    uncalibrated_keep_s = 2.0
+    """While uncalibrated, serial lines this much older than the newest sample are dropped (the
+    fusion that starts with a calibration only needs the recent past)."""
 
     def __init__(self, cfg: Config, calib: Calibration) -> None:
         self.cfg = cfg
@@ -129,8 +139,14 @@ class Pipeline:
         self._last_depth_t = -math.inf
         self._last_att_t = -math.inf
         self._latest_t = -math.inf
-        self._pre_fusion: list[Line] = []
-        self._averager = MarkerAverager(calib.markers, calib.lens, cfg.water.refractive_index)
+        self._pre_fusion: deque[Line] = deque()
+        #: How many calibrations have been taken into use (start-up refinement or set_markers):
+        #: the viewer re-draws the markers when it changes.
+        self.calibration_version = 0
+        # The start-up refinement; None without clicked markers or once a calibration was set.
+        self._averager: MarkerAverager | None = (
+            MarkerAverager(calib.markers, calib.lens, cfg.water.refractive_index)
+            if calib.complete else None)
         self.mapper = SonarMapper(
             MapSettings.from_mapping({**cfg.map.model_dump(),
                                       "tank_radius_m": cfg.tank.radius_m,
@@ -150,23 +166,54 @@ class Pipeline:
         medians. Until then LEDs are still detected and the frames wait to be fused.
         """
         c = self.cfg.calibration
+        averager = self._averager
+        assert averager is not None
         if frame is not None and frame.index % c.refine_every == 0:
-            self._averager.add(frame.image)
-        if self._averager.frames == 0 or (frame is not None
-                                          and self._averager.frames < c.refine_frames):
+            averager.add(frame.image)
+        if averager.frames == 0 or (frame is not None and averager.frames < c.refine_frames):
             return
+        refined, fit = averager.result()
+        # The paper's method needs all eight: a marker left out of the refractive fit keeps
+        # its best single centre there.
+        self._use(refined, fit, averager.best())
+
+    def set_markers(self, markers: list[MarkerSpec]) -> CameraFit:
+        """Localise with these marker pixels from the next frame on.
+
+        The pixels are taken as they are (the calibration page has refined them on the discs
+        already): the camera is fitted to them and the localiser swapped. The fusion keeps its
+        depth and attitude history; a start-up refinement still under way is abandoned.
+
+        Args:
+            markers: the markers with world positions (``map``, m) and raw pixels (px).
+
+        Returns:
+            The new camera fit.
+
+        Raises:
+            CameraFitError: the markers do not determine a camera (nothing is changed then).
+        """
+        fit = fit_camera(self.calib.lens, markers, self.cfg.water.refractive_index)
+        self.calib = Calibration(self.calib.lens, list(markers), self.calib.source)
+        self._averager = None
+        self._use(list(markers), fit, list(markers))
+        return fit
+
+    def _use(self, refined: list[MarkerSpec], fit: CameraFit,
+             cube_markers: list[MarkerSpec]) -> None:
+        """Take a calibration into use: the localiser, and the fusion if it is the first."""
         cfg = self.cfg
-        refined, fit = self._averager.result()
         self.fit = fit
         self.refined_markers = refined
         if cfg.pose.method == "cube":
-            # The paper's method needs all eight: a marker left out of the refractive fit
-            # keeps its best single centre here.
             loc: Any = CubeAdapter(
-                CubeLocalizer(self.calib.lens, self._averager.best(),
-                              self.calib.marker_depth_m), cfg)
+                CubeLocalizer(self.calib.lens, cube_markers, self.calib.marker_depth_m), cfg)
         else:
             loc = RefractiveLocalizer(fit.camera, cfg)
+        self.calibration_version += 1
+        if self.fusion is not None:
+            self.fusion.loc = loc
+            return
         self.fusion = Fusion(loc, FusionSettings(
             density_kg_m3=cfg.water.density_kg_m3,
             surface_mbar=cfg.water.surface_mbar,
@@ -185,6 +232,9 @@ class Pipeline:
         elif isinstance(sample, Line):
             if self.fusion is None:
                 self._pre_fusion.append(sample)
+                if self._averager is None:
+                    while self._pre_fusion[0].t < sample.t - self.uncalibrated_keep_s:
+                        self._pre_fusion.popleft()
             else:
                 self._on_line(sample)
         elif isinstance(sample, Chunk):
@@ -194,7 +244,7 @@ class Pipeline:
 
     def finish(self) -> list[Pose]:
         """End of input: fuse whatever frames are still waiting."""
-        if self.fusion is None:
+        if self.fusion is None and self._averager is not None:
             self._calibrate(None)
         out = self._drain(final=True)
         # Frames that arrived before any calibration frame could be used have no pose.
@@ -228,7 +278,7 @@ class Pipeline:
 
     def _on_frame(self, frame: Frame) -> None:
         self.counters.frames += 1
-        if self.fusion is None:
+        if self.fusion is None and self._averager is not None:
             self._calibrate(frame)
         det = self.tracker.detect(frame.t, frame.image)
         self.last_detections = det
@@ -280,6 +330,14 @@ class Pipeline:
     def _drain(self, final: bool) -> list[Pose]:
         out: list[Pose] = []
         fusion = self.fusion
+        if fusion is None and self._averager is None:
+            # Uncalibrated: nothing to localise with, and no calibration on its way.
+            while self._pending and (final or self._latest_t - self._pending[0].t
+                                     > self.max_wait_s):
+                p = self._pending.popleft()
+                self.counters.status["lost"] += 1
+                out.append(Pose(p.t, *(math.nan,) * 6, "lost"))  # type: ignore[arg-type]
+            return out
         while self._pending and fusion is not None:
             p = self._pending[0]
             caught_up = self._last_depth_t > p.t and self._last_att_t > p.t

@@ -34,6 +34,7 @@ def _config(dive: Path, ep: Endpoints, rec: Path) -> Config:
     data["record"]["dir"] = str(rec)
     data["calibration"].update({"refine_frames": 6, "refine_every": 2})
     data["viewer"]["port"] = 0
+    data["web"]["port"] = 0
     return Config.model_validate(data)
 
 

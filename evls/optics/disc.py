@@ -86,6 +86,65 @@ def blue_dominance(image_bgr: npt.NDArray[np.generic]) -> npt.NDArray[np.float32
     return img[..., 0] - np.maximum(img[..., 1], img[..., 2])
 
 
+@dataclass(frozen=True)
+class DiscCandidate:
+    """A blue disc found without a click: a suggestion for the operator, not a refined centre.
+
+    Attributes:
+        center_px: the centre of the disc's largest inscribed circle, raw px (within ~1 px of
+            the disc's centre; a click there is then refined by :func:`refine_disc`).
+        radius_px: that circle's radius, px.
+    """
+
+    center_px: tuple[float, float]
+    radius_px: float
+
+
+def find_disc_candidates(image_bgr: npt.NDArray[np.generic], *, min_radius_px: float = 3.0,
+                         max_count: int = 24) -> list[DiscCandidate]:
+    """Every blue disc in the image, largest first (the calibration page's auto-suggest).
+
+    A global threshold on the blue dominance (halfway between the image's median and its
+    99.9th percentile, and at least twice :data:`MIN_CONTRAST_DN`), then the peaks of the
+    distance transform of the blue mask: a surface disc and the disc below it often touch in
+    the image and form one blob, but each keeps its own inscribed-circle peak. Peaks under a
+    third of the largest radius are left out (fragments of a disc cut by glare or a tape).
+
+    Args:
+        image_bgr: (H, W, 3) raw camera image, BGR.
+        min_radius_px: smallest inscribed radius taken for a disc, px.
+        max_count: at most this many candidates.
+
+    Returns:
+        The candidates, by decreasing radius.
+    """
+    img = np.asarray(image_bgr)
+    if img.ndim != 3 or img.shape[2] < 3:
+        return []
+    dom = blue_dominance(img[..., :3])
+    lo, hi = np.percentile(dom, [50.0, 99.9])
+    thr = max(2.0 * MIN_CONTRAST_DN, 0.5 * float(lo + hi))
+    mask = (dom > thr).astype(np.uint8)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    dist = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
+    peaks = (dist >= min_radius_px) & (dist >= cv2.dilate(dist, np.ones((5, 5), np.uint8)))
+    ys, xs = np.nonzero(peaks)
+    order = np.argsort(-dist[ys, xs], kind="stable")
+    out: list[DiscCandidate] = []
+    for k in order:
+        x, y, r = float(xs[k]), float(ys[k]), float(dist[ys[k], xs[k]])
+        if out and r < out[0].radius_px / 3.0:
+            break
+        # A plateau or a ridge has many maxima: keep one per disc (none inside a bigger one).
+        if any(math.hypot(x - c.center_px[0], y - c.center_px[1]) < max(r, c.radius_px)
+               for c in out):
+            continue
+        out.append(DiscCandidate((x, y), r))
+        if len(out) >= max_count:
+            break
+    return out
+
+
 def disc_image(camera: RefractiveCamera, marker_world: npt.ArrayLike, diameter_m: float,
                ) -> tuple[FloatArray, float, FloatArray]:
     """The predicted image of a horizontal disc: boundary polygon, area and area centroid.
@@ -489,6 +548,7 @@ def refine_markers(
     diameter_m: float = 0.3,
     iterations: int = 2,
     search_radius_px: float = 25.0,
+    reasons: dict[str, str] | None = None,
 ) -> tuple[list[MarkerSpec], CameraFit]:
     """Clicks → refined disc centres and the camera fit, alternating the two.
 
@@ -505,6 +565,8 @@ def refine_markers(
         diameter_m: the discs' diameter, m.
         iterations: refine ↔ fit rounds.
         search_radius_px: see :func:`refine_disc`.
+        reasons: if given, filled with ``{name: why}`` for each marker whose disc was not found
+            in the last round (those keep their click).
 
     Returns:
         ``(markers with refined pixels, the final CameraFit)``.
@@ -515,6 +577,8 @@ def refine_markers(
     others = [(m.world, diameter_m) for m in current]
     fit = fit_camera(lens, current, n)
     for _ in range(max(1, iterations)):
+        if reasons is not None:
+            reasons.clear()
         refined: list[MarkerSpec] = []
         for m in current:
             if m.pixel is None:
@@ -526,6 +590,8 @@ def refine_markers(
             if d is None:
                 logger.warning("marker %s: disc not found (%s); keeping the click", m.name,
                                why[0] if why else "?")
+                if reasons is not None:
+                    reasons[m.name] = why[0] if why else "disc not found"
                 refined.append(m)
             else:
                 refined.append(MarkerSpec(m.name, m.world, d.center_px))
@@ -553,11 +619,13 @@ class MarkerAverager:
         diameter_m: disc diameter, m.
         glare_dn: a pixel whose three channels all exceed this is glare.
         area_tol: a frame's area may differ from the marker's median area by this fraction.
+        fit: a camera fit the ``markers`` were already refined with (:func:`refine_markers`):
+            the first frame then skips that step.
     """
 
     def __init__(self, markers: Sequence[MarkerSpec], lens: Lens, n: float = N_WATER, *,
                  diameter_m: float = 0.3, glare_dn: float = 235.0,
-                 area_tol: float = 0.08) -> None:
+                 area_tol: float = 0.08, fit: CameraFit | None = None) -> None:
         self.lens = lens
         self.n = n
         self.diameter_m = diameter_m
@@ -567,7 +635,7 @@ class MarkerAverager:
         # Per marker: (centre u, v, area px², touched by glare) for every frame it was found.
         self.samples: dict[str, list[tuple[float, float, float, bool]]] = {
             m.name: [] for m in self.markers}
-        self.fit: CameraFit | None = None
+        self.fit: CameraFit | None = fit
         self.frames = 0
 
     def add(self, image_bgr: npt.NDArray[np.generic]) -> None:

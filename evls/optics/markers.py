@@ -7,12 +7,21 @@ its ``pixel``: where its centre appears in the raw camera image (px, sub-pixel).
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import shutil
+import tempfile
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 MARKER_NAMES = ("P1", "P2", "P3", "P4", "P1'", "P2'", "P3'", "P4'")
+
+DEFAULT_SIDE_M = 2.0
+"""The surface square's side, m (the Naraha deployment)."""
+DEFAULT_DEPTH_M = 1.0
+"""D: how far the lower square hangs below the surface one, m (the Naraha deployment)."""
 
 
 class MarkerFileError(ValueError):
@@ -26,6 +35,20 @@ class MarkerSpec:
     name: str
     world: tuple[float, float, float]
     pixel: tuple[float, float] | None = None
+
+
+def default_markers(side_m: float = DEFAULT_SIDE_M,
+                    depth_m: float = DEFAULT_DEPTH_M) -> list[MarkerSpec]:
+    """The eight markers of a square of side ``side_m`` centred on the ``map`` origin, at the
+    surface (z = 0) and ``depth_m`` below it, without pixels.
+
+    P1 is at (−s/2, −s/2), then counter-clockwise seen from above (P2 at +x, P3 at +x +y,
+    P4 at +y); P1'..P4' directly below them.
+    """
+    h = 0.5 * side_m
+    xy = [(-h, -h), (h, -h), (h, h), (-h, h)]
+    return [MarkerSpec(name, (x, y, 0.0 if k < 4 else -depth_m))
+            for k, (name, (x, y)) in enumerate(zip(MARKER_NAMES, xy + xy, strict=True))]
 
 
 def markers_to_toml(markers: list[MarkerSpec], header: str = "") -> str:
@@ -44,6 +67,39 @@ def markers_to_toml(markers: list[MarkerSpec], header: str = "") -> str:
 def save_markers(path: Path, markers: list[MarkerSpec], header: str = "") -> None:
     """Write ``markers.toml``."""
     Path(path).write_text(markers_to_toml(markers, header))
+
+
+def save_markers_atomic(path: Path, markers: list[MarkerSpec], header: str = "") -> Path | None:
+    """Replace ``markers.toml`` atomically, keeping the old file as ``markers.toml.bak``.
+
+    The new text is written to a temporary file in the same folder, flushed to disk and renamed
+    over the old one, so a reader (or a crash) sees either the old file or the new one, never a
+    half-written one.
+
+    Returns:
+        The backup's path, or None if there was no old file.
+
+    Raises:
+        OSError: the folder is not writable (nothing has been changed then).
+    """
+    path = Path(path)
+    text = markers_to_toml(markers, header)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        backup = None
+        if path.exists():
+            backup = path.with_name(path.name + ".bak")
+            shutil.copy2(path, backup)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return backup
 
 
 def load_markers(path: Path) -> list[MarkerSpec]:
