@@ -201,8 +201,11 @@ class Daemon:
         period = 0.02
         last = time.monotonic()
         while True:
+            # asyncio.timeout, not wait_for: on Python 3.11 wait_for can swallow a cancellation
+            # that lands as its timeout fires, and this loop would then outlive the shutdown.
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), period)
+                async with asyncio.timeout(period):
+                    await self._wake.wait()
             self._wake.clear()
             now = time.monotonic()
             lagged = now - last > 2 * period

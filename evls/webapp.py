@@ -82,9 +82,9 @@ MAX_QUEUED = 4
 """Most refine/check/save jobs waiting for the worker at once; more are refused (503)."""
 HISTORY_FRAMES = 30
 """Recent frames kept (their JPEG bytes) for freezing and the multi-frame check."""
-CHECK_FRAMES = 6
+CHECK_FRAMES = 10
 """Frames a check refines over: the frozen one and up to this many − 1 older ones."""
-CHECK_STEP = 3
+CHECK_STEP = 2
 """Frames apart that those are taken (ripple and glare decorrelate between them)."""
 SNAPSHOTS = 4
 """Frozen frames kept (the oldest is forgotten first)."""

@@ -223,7 +223,7 @@ function render() {
     }
   }
   for (const m of S.markers) {
-    if (!m.click && m.saved && S.live) {
+    if (!m.click && m.saved) {
       const [u, v] = P(m.saved);
       ring(ctx, u, v, 5 * k, "rgba(200,200,200,0.7)", 1 * k);
     }
@@ -459,6 +459,7 @@ async function save(force) {
     $("token").focus();
     say(r.data.error, "bad");
     document.body.dataset.saveRefused = r.status;
+    document.body.dataset.refusals = (parseInt(document.body.dataset.refusals || "0", 10) + 1).toString();
     return;
   }
   if (r.data.check) showCheck(r.data.check);
