@@ -92,7 +92,8 @@ class DiscCandidate:
 
     Attributes:
         center_px: the centre of the disc's largest inscribed circle, raw px (within ~1 px of
-            the disc's centre; a click there is then refined by :func:`refine_disc`).
+            the centre of a whole disc, 2–3 px of a lower disc partly hidden behind the one
+            above it; a click there is then refined by :func:`refine_disc`).
         radius_px: that circle's radius, px.
     """
 

@@ -5,7 +5,7 @@ worker thread. They use the disc detection, refinement and camera fit the pipeli
 (:mod:`evls.optics.disc`, :mod:`evls.optics.camera_fit`), in this order:
 
 1. each click is first snapped to the blue disc under it (:func:`approximate_centre`: the
-   nearest auto-suggested disc, :func:`~evls.optics.disc.find_disc_candidates`, within ~1.5 px
+   nearest auto-suggested disc, :func:`~evls.optics.disc.find_disc_candidates`, within 1–3 px
    of its centre). Not yet sub-pixel: a surface disc and the disc below it often touch in the
    image, and only a camera model tells their edges apart;
 2. from four markers on, :func:`refine_clicks` fits the camera to those centres and refines
@@ -57,7 +57,7 @@ class ClickResult:
         click_px: where the operator clicked, raw px.
         center_px: the disc's centre, raw px; None if no disc was found near the click.
         refined: True if ``center_px`` is the sub-pixel, bias-corrected centre; False if it is
-            the snapped (≈1.5 px) one.
+            the snapped one (1–3 px).
         reason: why no disc (or no sub-pixel centre) was found; None if all went well.
     """
 
