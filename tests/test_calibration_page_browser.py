@@ -103,7 +103,7 @@ async def test_operator_calibrates_a_running_daemon(calib_dive: Path, tmp_path: 
             assert np.hypot(*np.subtract([float(v) for v in c.split(",")], m.pixel)) < 1.0
 
         await page.click("#check")
-        await page.wait_for_selector("#messages p.good", timeout=60_000)
+        await page.wait_for_selector("body[data-check='ok']", timeout=60_000)
         assert "fit OK" in await page.inner_text("#messages")
         await page.click("#save")
         await page.wait_for_selector("body[data-saved='1']", timeout=60_000)
@@ -175,7 +175,7 @@ async def test_swapped_pair_is_flagged(calib_dive: Path, tmp_path: Path, browser
         px["P2"], px["P3"] = px["P3"], px["P2"]  # the classic slip
         await click_all(page, [(m.name, px[m.name]) for m in truth])
         await page.click("#check")
-        await page.wait_for_selector("#messages p.bad", timeout=60_000)
+        await page.wait_for_selector("body[data-check='bad']", timeout=60_000)
         assert "P2 and P3 look swapped" in await page.inner_text("#messages")
         for name in ("P2", "P3"):
             assert "flagged" in (await page.get_attribute(
@@ -192,7 +192,7 @@ async def test_swapped_pair_is_flagged(calib_dive: Path, tmp_path: Path, browser
             await click_image(page, *offset_click(t.pixel, k))
         await wait_rows(page, list(px), ("refined",))
         await page.click("#check")
-        await page.wait_for_selector("#messages p.good", timeout=60_000)
+        await page.wait_for_selector("body[data-check='ok']", timeout=60_000)
         assert "fit OK" in await page.inner_text("#messages")
     finally:
         await server.stop()

@@ -18,10 +18,12 @@ const S = {
   active: null,         // marker the next click goes to
   undo: [],             // stack of JSON copies of S.markers
   check: null,          // last /api/check answer (null once anything changes)
-  seq: 0,               // refine requests: only the newest answer counts
+  refining: false,      // a refine request is on its way
+  refineAgain: false,   // ... and the clicks changed since it was sent
+  freezing: null,       // the freeze request on its way (clicks wait for it)
   token: sessionStorage.getItem("evls-token") || "",
   pointer: null,        // [u, v] under the pointer, image px
-  loupeZoom: 6,
+  loupeZoom: 4,
 };
 
 // ------------------------------------------------------------------ server
@@ -72,7 +74,13 @@ function pushUndo() {
   S.undo.push(JSON.stringify(S.markers));
   if (S.undo.length > 100) S.undo.shift();
 }
-function changed() { S.check = null; render(); }
+function changed() {
+  // A check is of the clicks it was made with: once they change it is stale.
+  if (S.check) $("messages").replaceChildren();
+  S.check = null;
+  delete document.body.dataset.check;
+  render();
+}
 
 function setClick(name, uv) {
   pushUndo();
@@ -99,12 +107,20 @@ function body(extra) {
   }, extra || {});
 }
 
+// One refine request at a time: clicks made while one is on its way are sent together, in one
+// more request, when it returns (a gloved operator clicks faster than the server refines).
 async function refine() {
   if (S.snapshot === null) return;
-  const seq = ++S.seq;
-  $("status").textContent = "refining…";
-  const r = await api("/api/refine", body());
-  if (seq !== S.seq) return; // a newer click is on its way
+  if (S.refining) { S.refineAgain = true; return; }
+  S.refining = true;
+  let r;
+  try {
+    do {
+      S.refineAgain = false;
+      $("status").textContent = "refining…";
+      r = await api("/api/refine", body());
+    } while (S.refineAgain);
+  } finally { S.refining = false; }
   if (!r.ok) { say(r.data.error, "bad"); status(); return; }
   for (const m of S.markers) { m.center = null; m.refined = false; m.reason = null; }
   for (const res of r.data.markers) {
@@ -135,7 +151,12 @@ async function loadLive() {
   } catch (e) { /* the daemon may be restarting: try again */ }
 }
 
-async function freeze() {
+function freeze() {
+  if (!S.freezing) S.freezing = doFreeze().finally(() => { S.freezing = null; });
+  return S.freezing;
+}
+
+async function doFreeze() {
   const r = await api("/api/freeze", { frame_index: S.frameIndex });
   if (!r.ok) { say(r.data.error, "bad"); return false; }
   const img = await fetch(`/api/snapshot/${r.data.snapshot}.jpg`);
@@ -146,6 +167,7 @@ async function freeze() {
   $("freeze").textContent = "Back to live";
   $("frame-info").textContent = `frozen · frame ${r.data.frame_index} (+${r.data.frames - 1} earlier for the check) · ${r.data.suggestions.length} discs found`;
   document.body.classList.add("frozen");
+  $("hint").textContent = "Click each disc as the diagram asks; the loupe magnifies what is under the pointer (scroll to zoom). To re-click a marker, pick it in the diagram or the table.";
   render();
   if (S.markers.some((m) => m.click)) refine(); // clicks carry over to the new frame
   return true;
@@ -155,6 +177,7 @@ function goLive() {
   S.live = true; S.snapshot = null; S.suggestions = []; S.check = null;
   $("freeze").textContent = "Freeze frame";
   document.body.classList.remove("frozen");
+  $("hint").textContent = "Live. Click a blue disc to start: the frame freezes at the first click.";
   loadLive();
 }
 
@@ -265,14 +288,18 @@ function drawLoupe() {
   ctx.fillStyle = "#000"; ctx.fillRect(0, 0, l.width, l.height);
   ctx.drawImage(c, u + 0.5 - span / 2, v + 0.5 - span / 2, span, span, 0, 0, l.width, l.height);
   cross(ctx, l.width / 2, l.height / 2, 12, "rgba(255,255,255,0.9)", 1);
-  ctx.font = "12px system-ui, sans-serif"; ctx.fillStyle = "#fff";
-  ctx.fillText(`${u.toFixed(1)}, ${v.toFixed(1)} px  ×${z}`, 6, l.height - 8);
+  ctx.font = "12px system-ui, sans-serif"; ctx.textAlign = "center";
+  ctx.lineWidth = 3; ctx.strokeStyle = "rgba(0,0,0,0.8)"; ctx.fillStyle = "#fff";
+  const txt = `${u.toFixed(1)}, ${v.toFixed(1)} px · ×${z}`;
+  ctx.strokeText(txt, l.width / 2, l.height - 22); ctx.fillText(txt, l.width / 2, l.height - 22);
+  ctx.textAlign = "start";
   // Beside the pointer, on the side with room, so it never hides what is being clicked.
   const x = (u + 0.5) / imageScale() + rect.left - wrap.left;
   const y = (v + 0.5) / imageScale() + rect.top - wrap.top;
   const w = l.offsetWidth || 200;
-  l.style.left = `${x + 24 + w < wrap.width ? x + 24 : x - 24 - w}px`;
-  l.style.top = `${Math.max(0, Math.min(y - w / 2, wrap.height - w))}px`;
+  // Up and to one side, so the disc being aimed at and its neighbours stay in sight.
+  l.style.left = `${x + 40 + w < wrap.width ? x + 40 : x - 40 - w}px`;
+  l.style.top = `${Math.max(0, Math.min(y - w - 40, wrap.height - w))}px`;
   l.hidden = false;
 }
 
@@ -317,7 +344,6 @@ function buildCube() {
     t.textContent = name;
     g.addEventListener("click", () => { S.active = name; render(); });
   }
-  el("text", { x: 196, y: 140, class: "cube-note" }).textContent = "x →";
   $("cube").replaceChildren(svg);
 }
 
@@ -405,20 +431,31 @@ function status() {
   if (!st) return;
   const pill = $("status");
   const fix = st.fix || "–";
-  pill.textContent = st.calibrated ? `calibrated · v${st.calibration_version} · ${fix}` : `not calibrated · ${fix}`;
+  pill.textContent = st.calibrated ? `calibrated · v${st.calibration_version} · ${fix}`
+    : fix === "not calibrated" ? fix : `not calibrated · ${fix}`;
   pill.className = `pill ${st.calibrated ? "good" : "warn"}`;
 }
 
 // ------------------------------------------------------------------ check and save
 function showCheck(chk) {
   S.check = chk;
+  document.body.dataset.check = chk.ok ? "ok" : "bad";
   for (const row of chk.markers) {
     const m = marker(row.name);
     if (row.center && chk.refined) { m.center = row.center; m.refined = true; m.reason = null; }
   }
   const lines = chk.messages.slice();
   if (chk.fit) lines.push(`Camera at (${chk.fit.camera_center_m.map((v) => v.toFixed(3)).join(", ")}) m; ${chk.refined ? `centres refined over ${chk.frames_used} frames` : "centres not yet refined"}.`);
-  say(lines, chk.ok ? "good" : "bad");
+  const box = $("messages");
+  box.replaceChildren();
+  for (const line of lines) {
+    const p = document.createElement("p");
+    // Mid-calibration a check is a guide: a sound fit of the markers so far is good news.
+    p.className = chk.ok || line.startsWith("fit OK") || line.startsWith("Camera at") ? "good"
+      : line.startsWith("not clicked yet") ? "info" : "bad";
+    p.textContent = line;
+    box.append(p);
+  }
   render();
 }
 
@@ -497,7 +534,7 @@ async function onCanvasClick(ev) {
   if (!S.image) return;
   let uv = imagePoint(ev);
   if (!S.active) { say("Every marker is clicked: pick one in the diagram or the table to re-click it.", "info"); return; }
-  if (S.live && !(await freeze())) return;
+  if ((S.live || S.freezing) && !(await freeze())) return;
   // One click on a highlighted disc accepts it.
   const k = imageScale();
   let best = null;

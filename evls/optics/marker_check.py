@@ -81,6 +81,7 @@ class MarkerCheck:
         refined: True when ``markers`` are the multi-frame, bias-corrected centres.
         frames_used: frames the multi-frame refinement ran over (0 if it did not run).
         notes: markers the check could not refine, ``{name: why}``.
+        not_clicked: markers without a click.
     """
 
     markers: tuple[MarkerSpec, ...]
@@ -89,6 +90,7 @@ class MarkerCheck:
     refined: bool
     frames_used: int
     notes: dict[str, str]
+    not_clicked: tuple[str, ...] = ()
 
     @property
     def missing(self) -> tuple[str, ...]:
@@ -103,7 +105,10 @@ class MarkerCheck:
 
     def messages(self) -> list[str]:
         """What the operator should know, most important first."""
-        out = [f"{name}: not clicked, or no disc found near the click" for name in self.missing]
+        lost = [n for n in self.missing if n not in self.not_clicked]
+        out = [f"{name}: no disc found near the click: re-click it" for name in lost]
+        if self.not_clicked:
+            out.append(f"not clicked yet: {', '.join(self.not_clicked)}")
         out += [f"{name}: {why}" for name, why in self.notes.items()]
         if self.diagnosis is not None:
             out += list(self.diagnosis.messages)
@@ -210,17 +215,18 @@ def check_markers(images: Sequence[npt.NDArray[np.generic]], clicks: Sequence[Cl
     snapped = [MarkerSpec(m.name, m.world, by_name[m.name].center_px if m.name in by_name
                           else None) for m in markers]
     found = [m for m in snapped if m.pixel is not None]
+    todo = tuple(m.name for m in markers if m.name not in by_name)
     if len(found) < 4:
-        return MarkerCheck(tuple(snapped), None, None, False, 0, {})
+        return MarkerCheck(tuple(snapped), None, None, False, 0, {}, todo)
     try:
         fit = fit_camera(lens, found, n)
     except CameraFitError:
-        return MarkerCheck(tuple(snapped), None, None, False, 0, {})
+        return MarkerCheck(tuple(snapped), None, None, False, 0, {}, todo)
     diag = fit.diagnose()
     # A swapped pair or a mis-click shows in the snapped centres already, and it would bend the
     # camera that the sub-pixel refinement needs: name it before refining anything.
     if diag.swapped is not None or diag.outlier is not None or not images:
-        return MarkerCheck(tuple(snapped), fit, diag, False, 0, {})
+        return MarkerCheck(tuple(snapped), fit, diag, False, 0, {}, todo)
     notes: dict[str, str] = {}
     first, fit1 = refine_markers(images[0], found, lens, n, diameter_m=diameter_m,
                                  reasons=notes)
@@ -235,7 +241,7 @@ def check_markers(images: Sequence[npt.NDArray[np.generic]], clicks: Sequence[Cl
     by_final = {m.name: m for m in final}
     out = tuple(by_final.get(m.name, m) for m in snapped)
     notes = {k: f"no sub-pixel centre ({v}); the snapped one is used" for k, v in notes.items()}
-    return MarkerCheck(out, fit, fit.diagnose(), True, len(images), notes)
+    return MarkerCheck(out, fit, fit.diagnose(), True, len(images), notes, todo)
 
 
 def project_polyline(camera: RefractiveCamera, points_map: npt.ArrayLike,
