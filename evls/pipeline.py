@@ -44,11 +44,15 @@ from evls.optics.disc import MarkerAverager
 from evls.optics.led_pose import solve_pose, solve_position_one_led
 from evls.optics.markers import MarkerSpec
 from evls.samples import Chunk, Frame, Line, Sample
+from evls.vision.background import StaticBackground
 from evls.vision.leds import Detections, ExpectedLeds, LedTracker
 from evls.wire.imagenex import ProtocolOptions
 from evls.wire.nmea import AttitudeSentence, DepthSentence, NmeaError, parse_line
 
 logger = logging.getLogger(__name__)
+
+BACKGROUND_EVERY_S = 1.0
+"""Spacing of the frames the static background is built from, s (10 of them)."""
 
 
 class RefractiveLocalizer:
@@ -151,6 +155,10 @@ class Pipeline:
         self._averager: MarkerAverager | None = (
             MarkerAverager(calib.markers, calib.lens, cfg.water.refractive_index)
             if calib.complete else None)
+        # The static scene behind the vehicle, collected over the first frames (the tracker
+        # measures LEDs against it from then on: see evls.vision.background).
+        self._background: StaticBackground | None = StaticBackground()
+        self._bg_next_t = -math.inf
         self.mapper = SonarMapper(
             MapSettings.from_mapping({**cfg.map.model_dump(),
                                       "tank_radius_m": cfg.tank.radius_m,
@@ -180,6 +188,15 @@ class Pipeline:
         # The paper's method needs all eight: a marker left out of the refractive fit keeps
         # its best single centre there.
         self._use(refined, fit, averager.best())
+
+    def _finish_background(self) -> None:
+        """Give the tracker the static scene collected."""
+        if self._background is None:
+            return
+        result = self._background.result()
+        self._background = None
+        if result is not None:
+            self.tracker.set_background(*result)
 
     def set_markers(self, markers: list[MarkerSpec]) -> CameraFit:
         """Localise with these marker pixels from the next frame on.
@@ -286,6 +303,14 @@ class Pipeline:
             self._calibrate(frame)
         det = self.tracker.detect(frame.t, frame.image)
         self.last_detections = det
+        bg = self._background
+        if bg is not None and frame.t >= self._bg_next_t:
+            # A frame every BACKGROUND_EVERY_S over the first ~10 s: the static scene for the
+            # tracker (spread out, so the vehicle and slow glints have moved on).
+            if bg.add(frame.image, det):
+                self._bg_next_t = frame.t + BACKGROUND_EVERY_S
+            if bg.frames >= bg.max_frames:
+                self._finish_background()
         self.quick_pose = self._quick_pose(frame.t, det)
         if self.on_frame is not None:
             self.on_frame(frame)

@@ -371,3 +371,65 @@ def test_settings_scale() -> None:
     s = TrackerSettings().scaled(0.5)
     assert s.coarse_factor == 1 and s.max_sep_px == 30.0 and s.window_px == 24
     assert s.max_width_px == TrackerSettings().max_width_px
+
+
+def test_against_the_static_background_a_strip_touching_the_tape_is_measured(
+        naraha: Renderer) -> None:
+    """The red strip 6 px from the tape's centre line (its bloom over the tape's red band):
+    against a window's single level the band and the strip run together and the tracker
+    refuses most frames; against the static background built from frames with the vehicle
+    elsewhere (glare and the vehicle left out) the band cancels, and the strip is measured
+    right on ≥ 40 of the 48 frames (no-background: 16)."""
+    from evls.vision.background import StaticBackground
+
+    bgm = StaticBackground()
+    for k in range(10):
+        t = 0.5 + k
+        img = naraha.render(t, (-1.5 + 0.1 * k, -1.2, -2.0, 0.3, 0.0, 0.0))
+        bgm.add(img, LedTracker().detect(t, img))  # taken where an LED shows where it is
+    bg = bgm.result()
+    assert bg is not None
+    found = frames = 0
+    for frac in (0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65):
+        tracker = LedTracker()
+        tracker.set_background(*bg)
+        for k in range(6):
+            t = 13.0 + k / 15
+            pose = _next_to_tape(naraha, 1.5, 6.0, frac + 0.004 * k)
+            img = naraha.render(t, pose)
+            if not (_visible(naraha, None, img, pose, "red", 2)
+                    and _visible(naraha, None, img, pose, "green", 2)):
+                continue
+            frames += 1
+            det = tracker.detect(t, img)
+            if det.both:
+                found += 1
+                red, green = _rippled_truth(naraha, t, pose)
+                assert max(_err(det, "red", red), _err(det, "green", green)) <= _tol(naraha)
+    print(f"\nbeside the tape against the background: {found}/{frames} frames")
+    assert frames >= 40 and found >= frames - 8
+
+
+def test_static_background_leaves_the_vehicle_out(clean: Renderer) -> None:
+    """The median of frames with the vehicle moving through is the scene without it (within
+    the noise); where it sat still in more than half of the frames there is no background."""
+    from evls.vision.background import StaticBackground
+
+    bgm = StaticBackground()
+    parked = (0.5, -0.5, -1.0, 1.0, 0.0, 0.0)
+    poses = [parked] * 5 + [(-1.5 + 0.8 * k, 0.0, -1.0, 0.0, 0.0, 0.0) for k in range(4)]
+    for k, pose in enumerate(poses):
+        img = clean.render(0.2 * k, pose)
+        det = LedTracker().detect(0.2 * k, img)
+        assert det.both, det.reason
+        assert bgm.add(img, det)
+    result = bgm.result()
+    assert result is not None
+    bg, valid = result
+    still = cv2.blur(clean.background, (3, 3))
+    diff = np.abs(bg.astype(int) - still.astype(int))[valid > 0]
+    assert np.percentile(diff, 99.9) <= 6  # sensor noise, and nothing of the vehicle
+    r_px, _ = clean.led_centres_px(poses[6])
+    assert valid[round(r_px[1]), round(r_px[0])] > 0  # passed through: background there
+    p_px, _ = clean.led_centres_px(parked)
+    assert valid[round(p_px[1]), round(p_px[0])] == 0  # parked on 5 of 9: none

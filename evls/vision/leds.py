@@ -566,6 +566,22 @@ class LedTracker:
         self._glare_kernel = np.ones((2 * settings.glare_margin_px + 1,) * 2, np.uint8)
         self._nms_kernel = np.ones((3, 3), np.uint8)
         self._gauss: dict[tuple[float, int], F32Array] = {}
+        self._background: U8Image | None = None
+        self._bg_invalid: U8Image | None = None
+
+    def set_background(self, background: U8Image | None,
+                       valid: U8Image | None = None) -> None:
+        """Measure LEDs against a per-pixel background of the static scene from now on.
+
+        Args:
+            background: (H, W, 3) uint8 BGR, the 3×3 mean of the static scene
+                (:class:`evls.vision.background.StaticBackground`), or None to go back to a
+                window's single level.
+            valid: (H, W) uint8, 255 where ``background`` holds; a window with any pixel
+                outside it uses its single level.
+        """
+        self._background = background
+        self._bg_invalid = None if valid is None else cv2.bitwise_not(valid)
 
     def reset(self) -> None:
         """Forget the track (the next frame is searched from scratch)."""
@@ -642,14 +658,32 @@ class LedTracker:
             return out
         view = image[y0:y1, x0:x1]
         ci, o1, o2 = _CHANNELS[colour]
-        bg = _border_background(view)
         # Everything works on the 3×3 mean of the window (against sensor noise). A box
         # filter is point-symmetric, so it does not move a centroid.
         vb = cv2.blur(view, (3, 3), borderType=cv2.BORDER_REPLICATE)
         planes = cv2.split(vb)
-        pc = _subs(planes[ci], float(bg[ci]), cv2.CV_16S)
-        p1 = _subs(planes[o1], float(bg[o1]), cv2.CV_16S)
-        p2 = _subs(planes[o2], float(bg[o2]), cv2.CV_16S)
+        if self._background is not None and (
+                self._bg_invalid is None
+                or not cv2.countNonZero(self._bg_invalid[y0:y1, x0:x1])):
+            # Against the static scene pixel by pixel (a tape beside the strip cancels), less
+            # the window border's median of that difference (exposure, the water's drift).
+            d = cv2.subtract(vb, self._background[y0:y1, x0:x1], dtype=cv2.CV_16S)
+            off = _border_background(d)
+            dp = cv2.split(d)
+            pc = _subs(dp[ci], float(off[ci]), cv2.CV_16S)
+            p1 = _subs(dp[o1], float(off[o1]), cv2.CV_16S)
+            p2 = _subs(dp[o2], float(off[o2]), cv2.CV_16S)
+            # Darker than the window's level too, for "pigment" below: the vehicle's body is
+            # darker than the static scene it covers (a caustic pool on the floor), not a tape.
+            bg = _border_background(view)
+            dark_w = cv2.max(_subs(planes[o1], float(bg[o1]), cv2.CV_16S),
+                             _subs(planes[o2], float(bg[o2]), cv2.CV_16S))
+        else:
+            bg = _border_background(view)
+            pc = _subs(planes[ci], float(bg[ci]), cv2.CV_16S)
+            p1 = _subs(planes[o1], float(bg[o1]), cv2.CV_16S)
+            p2 = _subs(planes[o2], float(bg[o2]), cv2.CV_16S)
+            dark_w = None
         others = cv2.max(p1, p2)
         score = cv2.subtract(pc, others)
         # Foreign pixels, which no LED light can make and which therefore can neither seed
@@ -658,10 +692,12 @@ class LedTracker:
         # what is behind it; a red tape in air replaces the blue-green water with a surface
         # that absorbs green and blue.
         s = self.settings
+        pigment = cv2.bitwise_and(_cmps(others, -s.pigment_dn, cv2.CMP_LT),
+                                  _cmps(pc, s.pigment_dn, cv2.CMP_GT))
+        if dark_w is not None:
+            pigment = cv2.bitwise_and(pigment, _cmps(dark_w, -s.pigment_dn, cv2.CMP_LT))
         bad = cv2.bitwise_or(
-            _cmps(cv2.min(planes[o1], planes[o2]), s.saturation_dn, cv2.CMP_GE),
-            cv2.bitwise_and(_cmps(others, -s.pigment_dn, cv2.CMP_LT),
-                            _cmps(pc, s.pigment_dn, cv2.CMP_GT)))
+            _cmps(cv2.min(planes[o1], planes[o2]), s.saturation_dn, cv2.CMP_GE), pigment)
         n_bad = cv2.countNonZero(bad)
         if n_bad:
             score = cv2.bitwise_and(score, score, mask=cv2.bitwise_not(bad))
