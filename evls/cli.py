@@ -157,14 +157,20 @@ def _replay_with_viewer(args: argparse.Namespace, dive: Path, cfg: Any,
 
     from evls.replay_view import replay_view
     from evls.viewer import ViewerError
+    from evls.webapp import WebError
 
     def ready(url: str) -> None:
         print(f"viewer: {url}   (serving until Ctrl-C, also after the replay ends)", flush=True)
 
+    def page_ready(url: str) -> None:
+        print(f"calibration page: {url}   (a saved calibration is for the next replay or run)",
+              flush=True)
+
     try:
         return asyncio.run(replay_view(dive, Path(args.calib), cfg, Path(args.out),
-                                       args.realtime, ready=ready, progress=progress))
-    except ViewerError as exc:
+                                       args.realtime, ready=ready, progress=progress,
+                                       page_ready=page_ready))
+    except (ViewerError, WebError) as exc:
         raise UsageError(str(exc)) from None
 
 

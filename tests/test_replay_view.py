@@ -33,6 +33,7 @@ def dive(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _cfg(dive: Path) -> Config:
     data = load_config(dive / "config.toml").model_dump()
     data["viewer"] = ViewerConfig(port=0).model_dump()
+    data["web"]["port"] = 0
     data["calibration"].update({"refine_frames": 6, "refine_every": 2})
     return Config.model_validate(data)
 
@@ -69,14 +70,33 @@ async def test_view_serves_the_replay(dive: Path, tmp_path: Path) -> None:
         stop.set()
 
     tasks: list[asyncio.Task[None]] = []
+    pages: list[dict[str, object]] = []
 
     def ready(url: str) -> None:
         urls.append(url)
         tasks.append(asyncio.ensure_future(watch(url)))
 
+    async def page(url: str) -> None:
+        import aiohttp
+
+        async with aiohttp.ClientSession() as http:
+            async with http.get(url) as r:
+                assert r.status == 200 and "marker calibration" in (await r.text())
+            for _ in range(200):  # the replay's frames reach the page
+                async with http.get(url + "api/state") as r:
+                    state = await r.json()
+                if state.get("frame") is not None:
+                    pages.append(state)
+                    return
+                await asyncio.sleep(0.05)
+
+    def page_ready(url: str) -> None:
+        tasks.append(asyncio.ensure_future(page(url)))
+
     result = await replay_view(dive, dive / "calib", cfg, tmp_path / "viewed", realtime=True,
-                               stop=stop, ready=ready)
-    await asyncio.wait_for(tasks[0], 10)
+                               stop=stop, ready=ready, page_ready=page_ready)
+    await asyncio.wait_for(asyncio.gather(*tasks), 10)
+    assert pages, "the calibration page never saw a frame of the replay"
     assert urls and urls[0].startswith("http://127.0.0.1:")
     shown = np.concatenate(list(cloud_state(clients[0].messages).values()))
     assert 0 < len(shown) <= result.summary["sonar_map"]["map"]["voxels"]  # one per voxel
