@@ -204,6 +204,7 @@ class TrackerSettings:
             around a strip is not flat: the body's shading).
         alien_max_dn: pixels this bright in the LED's own channel are exempt from the alien
             test (clipping of the own channel inflates the ratio).
+        alien_min_px: fewer alien pixels than this near a blob are noise, not a cover.
         glare_margin_px: distance, px, within which a foreign pixel (white saturation or
             pigment) counts as touching a blob.
         max_contact: largest share of a blob's weight next to foreign pixels (more: the LED is
@@ -278,6 +279,7 @@ class TrackerSettings:
     alien_dn: float = 20.0
     alien_margin_dn: float = 12.0
     alien_max_dn: float = 200.0
+    alien_min_px: int = 4
     glare_margin_px: int = 1
     max_contact: float = 0.02
     raised_levels: tuple[float, ...] = (0.35, 0.5, 0.65, 0.8)
@@ -456,6 +458,14 @@ def _moment_length(mo: dict[str, float]) -> float:
     c20, c02, c11 = mo["mu20"] / m00, mo["mu02"] / m00, mo["mu11"] / m00
     lam1 = 0.5 * (c20 + c02 + math.sqrt(max((c20 - c02) ** 2 + 4 * c11 * c11, 0.0)))
     return _SQRT12 * math.sqrt(max(lam1, 0.0))
+
+
+def _moment_width(mo: dict[str, float]) -> float:
+    """The short-axis width √(12 λ₂) of a weight distribution's second moments, px."""
+    m00 = mo["m00"]
+    c20, c02, c11 = mo["mu20"] / m00, mo["mu02"] / m00, mo["mu11"] / m00
+    lam2 = 0.5 * (c20 + c02 - math.sqrt(max((c20 - c02) ** 2 + 4 * c11 * c11, 0.0)))
+    return _SQRT12 * math.sqrt(max(lam2, 0.0))
 
 
 def _crest(img: Arr, seed: tuple[int, int]) -> float:
@@ -845,9 +855,13 @@ class LedTracker:
             # The share of the weight next to foreign pixels.
             contact_k = 0.0 if near is None else float(
                 cv2.sumElems(cv2.bitwise_and(wgt, wgt, mask=near))[0]) / mo_k["m00"]
-            if shape is None and not merged and contact_k <= s.max_shape_contact:
+            # A support that runs out along an edge of the body (a dim strip at the body's
+            # end) is too wide for a strip: higher up it is the strip alone.
+            wide = _moment_width(mo_k) > s.max_width_px
+            if shape is None and not merged and not wide and contact_k <= s.max_shape_contact:
                 shape = mo_k
-            if (contact_k <= s.max_contact and not merged) or k == len(s.raised_levels):
+            if (contact_k <= s.max_contact and not merged and not wide) or \
+                    k == len(s.raised_levels):
                 chosen = (k, thr_k, mo_k, sup_k, contact_k)
             if k > 0 and chosen is not None:
                 break  # a raised level: the track has no use for the lengths above it
@@ -912,7 +926,9 @@ class LedTracker:
         alien = cv2.bitwise_and(
             cv2.bitwise_and(lit, _cmps(cv2.min(q1, q2), s.alien_dn, cv2.CMP_GT)),
             _cmps(excess, s.alien_margin_dn, cv2.CMP_GT))
-        return alien if cv2.countNonZero(alien) else None
+        # A glint's halo or a tape's band covers many pixels; a pixel or two inside the
+        # strip's own core are its colour's noise, not a cover.
+        return alien if cv2.countNonZero(alien) >= s.alien_min_px else None
 
     def _gaussian(self, sigma: float, r: int) -> F32Array:
         """A (2r+1)² Gaussian weight of σ = ``sigma`` px, peak 1 (cached)."""
