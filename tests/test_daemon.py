@@ -43,6 +43,9 @@ def _config(dive: Path, ep: Endpoints, rec: Path) -> Config:
     data["calibration"].update({"refine_frames": 6, "refine_every": 2})
     data["viewer"]["port"] = 0
     data["web"]["port"] = 0
+    # The counters are compared with what the emulators sent: a reply timed out on a loaded
+    # machine (1 s by default) would be one the head sent and nobody counted.
+    data["sonar"]["timeout_s"] = 5.0
     return Config.model_validate(data)
 
 
