@@ -72,6 +72,8 @@ Mode = Literal["track", "acquire"]
 
 # BGR channel indices: the LED's own channel and the two others, per colour.
 _CHANNELS: dict[str, tuple[int, int, int]] = {"red": (2, 1, 0), "green": (1, 2, 0)}
+LEARN_LEVELS_EVERY = 8
+"""A track learns its strip's lengths at the raised centroid levels on every this many frames."""
 _SQRT12 = math.sqrt(12.0)
 
 
@@ -578,6 +580,8 @@ class LedTracker:
         self._gauss: dict[tuple[float, int], F32Array] = {}
         self._background: U8Image | None = None
         self._bg_invalid: U8Image | None = None
+        self._frames = 0
+        self._learn_levels = True
 
     def set_background(self, background: U8Image | None,
                        valid: U8Image | None = None) -> None:
@@ -614,6 +618,11 @@ class LedTracker:
             raise ValueError("image must be an (H, W, 3) uint8 BGR array")
         exp = self.expect(t) if self.expect is not None else None
         self._t = t
+        self._frames += 1
+        # The strip's lengths at the raised levels change only with depth: learnt on every
+        # few frames (each costs four more floods per LED), and while they are still unknown.
+        self._learn_levels = self._frames % LEARN_LEVELS_EVERY == 0 or not all(
+            k.level_ratio for k in self._tracks.values())
         tr, tg = self._tracks["red"], self._tracks["green"]
         # Track while either LED was found on the last frame, or the fusion says where to
         # look; search the whole frame only when that fails.
@@ -826,7 +835,7 @@ class LedTracker:
         # iso-contour higher up is symmetric again (the blur and the bloom are). A strip
         # whose core they touch is partly covered and fails the contact test at every level.
         near = cv2.dilate(bad, self._glare_kernel) if bad is not None else None
-        crest = _crest(sc, seed)
+        crest: float | None = None
         merge_margin = s.merge_margin_dn + s.merge_margin_rel * peak
         shape: dict[str, float] | None = None
         chosen: tuple[int, float, dict[str, float], Arr, float] | None = None
@@ -848,9 +857,14 @@ class LedTracker:
             # A support holding something brighter than the seed's crest has run over a
             # saddle into another light (a tape's red band, a neighbouring glint): above the
             # saddle the two are apart.
-            merged = cv2.minMaxLoc(sc, sup_k)[1] > crest + merge_margin
+            top_k = cv2.minMaxLoc(sc, sup_k)[1]
+            if top_k > top + merge_margin and crest is None:
+                crest = _crest(sc, seed)  # only when the support rises above the seed
+            merged = top_k > (top if crest is None else crest) + merge_margin
             lengths.append(math.nan if merged else _moment_length(mo_k))
             if chosen is not None:
+                if not self._learn_levels:
+                    break
                 continue  # only the length at the higher levels (the track learns them)
             # The share of the weight next to foreign pixels.
             contact_k = 0.0 if near is None else float(
