@@ -398,7 +398,8 @@ class _Track:
         # a slow average is the reference that a partly covered strip fails against.
         self.length_ref = (b.length if self.length_ref <= 0
                            else self.length_ref + length_gain * (b.length - self.length_ref))
-        if b.level == 0 and len(b.level_lengths) > 1 and b.level_lengths[0] > 0:
+        if b.level == 0 and len(b.level_lengths) > 1 and b.level_lengths[0] > 0 and (
+                len(b.level_lengths) >= len(self.level_ratio)):
             # How much shorter the strip looks at each raised level, from clean fixes only.
             if len(self.level_ratio) != len(b.level_lengths):
                 self.level_ratio = [math.nan] * len(b.level_lengths)
@@ -863,8 +864,6 @@ class LedTracker:
             merged = top_k > (top if crest is None else crest) + merge_margin
             lengths.append(math.nan if merged else _moment_length(mo_k))
             if chosen is not None:
-                if not self._learn_levels:
-                    break
                 continue  # only the length at the higher levels (the track learns them)
             # The share of the weight next to foreign pixels.
             contact_k = 0.0 if near is None else float(
@@ -877,8 +876,8 @@ class LedTracker:
             if (contact_k <= s.max_contact and not merged and not wide) or \
                     k == len(s.raised_levels):
                 chosen = (k, thr_k, mo_k, sup_k, contact_k)
-            if k > 0 and chosen is not None:
-                break  # a raised level: the track has no use for the lengths above it
+            if chosen is not None and (k > 0 or not self._learn_levels):
+                break  # a raised level, or nothing to learn: no use for the lengths above
         assert chosen is not None
         level_k, thr, mo, sup, contact = chosen
         m00 = mo["m00"]
