@@ -845,6 +845,7 @@ class LedTracker:
         # and the window's (the water). A strip on the body, whose colour excess is below the
         # water's, would otherwise have its support run out over the water around the body.
         floor = max(e_loc, 0.0)
+        merged = True  # until the first support is tested
         for k, level in enumerate((s.rel_centroid, *s.raised_levels)):
             thr_k = floor + level * (top - floor)
             sup_k = _flood(sc, seed, thr_k)
@@ -858,10 +859,12 @@ class LedTracker:
             # A support holding something brighter than the seed's crest has run over a
             # saddle into another light (a tape's red band, a neighbouring glint): above the
             # saddle the two are apart.
-            top_k = cv2.minMaxLoc(sc, sup_k)[1]
-            if top_k > top + merge_margin and crest is None:
-                crest = _crest(sc, seed)  # only when the support rises above the seed
-            merged = top_k > (top if crest is None else crest) + merge_margin
+            # (A higher level's support lies inside a lower one's: once apart, always apart.)
+            if merged:
+                top_k = cv2.minMaxLoc(sc, sup_k)[1]
+                if top_k > top + merge_margin and crest is None:
+                    crest = _crest(sc, seed)  # only when the support rises above the seed
+                merged = top_k > (top if crest is None else crest) + merge_margin
             lengths.append(math.nan if merged else _moment_length(mo_k))
             if chosen is not None:
                 continue  # only the length at the higher levels (the track learns them)
@@ -870,8 +873,9 @@ class LedTracker:
                 cv2.sumElems(cv2.bitwise_and(wgt, wgt, mask=near))[0]) / mo_k["m00"]
             # A support that runs out along an edge of the body (a dim strip at the body's
             # end) is too wide for a strip: higher up it is the strip alone.
-            wide = _moment_width(mo_k) > s.max_width_px
-            if shape is None and not merged and not wide and contact_k <= s.max_shape_contact:
+            ok = not merged and contact_k <= s.max_shape_contact
+            wide = ok and _moment_width(mo_k) > s.max_width_px
+            if shape is None and ok and not wide:
                 shape = mo_k
             if (contact_k <= s.max_contact and not merged and not wide) or \
                     k == len(s.raised_levels):
