@@ -134,7 +134,7 @@ async def _page_client(base: str, stats: dict[str, Any]) -> None:
         while True:
             for path in ("/", "/api/frame.jpg"):
                 try:
-                    async with session.get(base + path) as r:
+                    async with session.get(base.rstrip("/") + path) as r:
                         stats["mb"] += len(await r.read()) / 1e6
                         key = f"{path} {r.status}"
                         stats["codes"][key] = stats["codes"].get(key, 0) + 1
@@ -202,7 +202,8 @@ async def bench(args: argparse.Namespace) -> None:
         assert devices.stdin is not None
         devices.stdin.write("go\n")
         devices.stdin.flush()
-        url = getattr(daemon, "web_url", None) or page_url  # the page, once the daemon serves it
+        url = daemon.state.page_url or page_url  # where the daemon serves the page
+        out["page_url"] = url
         clients = await asyncio.create_subprocess_exec(
             sys.executable, __file__, "--clients", daemon.state.viewer_url, url,
             str(args.viewers), str(args.pages), stdin=asyncio.subprocess.PIPE,
@@ -254,7 +255,8 @@ async def bench(args: argparse.Namespace) -> None:
         if "failed" in p:
             print(f"  page client failed: {p['failed']}")
         elif not p["codes"] or all(k.endswith(" 404") for k in p["codes"]):
-            print(f"  calibration page: missing at {page_url} ({p['errors']} failed requests, "
+            print(f"  calibration page: missing at {out.get('page_url', page_url)} "
+                  f"({p['errors']} failed requests, "
                   f"{p['last_error'] or 'HTTP 404'}; codes {p['codes']})")
         else:
             print(f"  page client: {p['codes']}, {p['mb']:.1f} MB, {p['errors']} errors")
