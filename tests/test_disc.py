@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 from evls.optics.camera import RefractiveCamera, look_down_rotation
 from evls.optics.camera_fit import camera_pose_error
-from evls.optics.disc import disc_image, refine_disc, refine_markers
+from evls.optics.disc import MarkerAverager, disc_image, refine_disc, refine_markers
 from evls.optics.lens import Lens
 from evls.optics.markers import MARKER_NAMES, MarkerSpec
 
@@ -156,21 +157,29 @@ def test_refine_markers_converges_from_clicks(together: np.ndarray) -> None:
     assert dc < 3e-3 and fit.diagnose().ok
 
 
-def test_on_the_simulator_frames() -> None:
+@pytest.fixture(scope="module")
+def half_res() -> tuple[Any, Lens, RefractiveCamera, Any]:
+    """The simulator's clean tank at 960×540 (keeps the renderer's set-up short): scene, lens,
+    camera and renderer."""
     render_mod = pytest.importorskip("evls.sim.render")
     from evls.sim.scene import SCENARIOS, make_scene
 
     scenario = SCENARIOS["clean"]
     scene = make_scene(scenario, 1)
     rig = scenario.camera
-    s = 0.5  # 960×540 keeps the renderer's set-up short
+    s = 0.5
     lens = Lens("fisheye", (960, 540), K=[[647 * s, 0, 961.3 * s], [0, 647 * s, 538.2 * s],
                                           [0, 0, 1]], D=[0.021, -0.006, 0.0015, -0.0003])
     cam = RefractiveCamera(lens, look_down_rotation(math.radians(rig.tilt_deg),
                                                     math.radians(rig.tilt_azimuth_deg),
                                                     math.radians(rig.yaw_deg)),
                            np.array(rig.position, dtype=float), scene.water_n)
-    renderer = render_mod.Renderer(scene, scenario, cam, seed=1)
+    return scene, lens, cam, render_mod.Renderer(scene, scenario, cam, seed=1)
+
+
+def test_on_the_simulator_frames(half_res: tuple[Any, Lens, RefractiveCamera, Any]
+                                 ) -> None:
+    scene, lens, cam, renderer = half_res
     frame = renderer.render(0.0, (0.0, 0.3, -2.5, 0.5, 0.0, 0.0))
     true = renderer.marker_centres_px()
     rng = np.random.default_rng(0)
@@ -184,26 +193,13 @@ def test_on_the_simulator_frames() -> None:
     assert err.max() < 0.3 and dc < 5e-3
 
 
-def test_averager_ignores_the_vehicle_passing_over_a_lower_disc() -> None:
+def test_averager_ignores_the_vehicle_passing_over_a_lower_disc(
+        half_res: tuple[Any, Lens, RefractiveCamera, Any]) -> None:
     """Over the frames the markers are averaged on, the vehicle (shallow, above the hanging
     square) hovers over P3' and covers part of it on 12 of 16: the averaged centre stays on
     the disc (the median over the frames of typical area was 2.9 px off here, 7 px on a dive).
     """
-    render_mod = pytest.importorskip("evls.sim.render")
-    from evls.optics.disc import MarkerAverager
-    from evls.sim.scene import SCENARIOS, make_scene
-
-    scenario = SCENARIOS["clean"]
-    scene = make_scene(scenario, 1)
-    rig = scenario.camera
-    s = 0.5
-    lens = Lens("fisheye", (960, 540), K=[[647 * s, 0, 961.3 * s], [0, 647 * s, 538.2 * s],
-                                          [0, 0, 1]], D=[0.021, -0.006, 0.0015, -0.0003])
-    cam = RefractiveCamera(lens, look_down_rotation(math.radians(rig.tilt_deg),
-                                                    math.radians(rig.tilt_azimuth_deg),
-                                                    math.radians(rig.yaw_deg)),
-                           np.array(rig.position, dtype=float), scene.water_n)
-    renderer = render_mod.Renderer(scene, scenario, cam, seed=1)
+    scene, lens, _, renderer = half_res
     true = renderer.marker_centres_px()
     ms = [MarkerSpec(m.name, m.world, tuple(float(v) for v in true[m.name] + 1.5))
           for m in scene.markers]
