@@ -455,20 +455,16 @@ def _cmps(src: Arr, value: float, op: int) -> Arr:
 _FLOOD_FLAGS = 8 | cv2.FLOODFILL_FIXED_RANGE | cv2.FLOODFILL_MASK_ONLY | (1 << 8)
 
 
-def _moment_length(mo: dict[str, float]) -> float:
-    """The long-axis length √(12 λ₁) of a weight distribution's second moments, px."""
+def _strip_axes(mo: dict[str, float]) -> tuple[float, float, float]:
+    """``(length, width, axis)`` of a weight distribution from its second moments: the long-
+    and short-axis extents √(12 λ) (px; a uniform bar's length and width) and the long axis's
+    angle (rad, image x towards y)."""
     m00 = mo["m00"]
     c20, c02, c11 = mo["mu20"] / m00, mo["mu02"] / m00, mo["mu11"] / m00
-    lam1 = 0.5 * (c20 + c02 + math.sqrt(max((c20 - c02) ** 2 + 4 * c11 * c11, 0.0)))
-    return _SQRT12 * math.sqrt(max(lam1, 0.0))
-
-
-def _moment_width(mo: dict[str, float]) -> float:
-    """The short-axis width √(12 λ₂) of a weight distribution's second moments, px."""
-    m00 = mo["m00"]
-    c20, c02, c11 = mo["mu20"] / m00, mo["mu02"] / m00, mo["mu11"] / m00
-    lam2 = 0.5 * (c20 + c02 - math.sqrt(max((c20 - c02) ** 2 + 4 * c11 * c11, 0.0)))
-    return _SQRT12 * math.sqrt(max(lam2, 0.0))
+    dd = math.sqrt(max((c20 - c02) ** 2 + 4 * c11 * c11, 0.0))
+    lam1, lam2 = max((c20 + c02 + dd) / 2, 0.0), max((c20 + c02 - dd) / 2, 0.0)
+    return _SQRT12 * math.sqrt(lam1), _SQRT12 * math.sqrt(lam2), 0.5 * math.atan2(2 * c11,
+                                                                                 c20 - c02)
 
 
 def _crest(img: Arr, seed: tuple[int, int]) -> float:
@@ -865,7 +861,7 @@ class LedTracker:
                 if top_k > top + merge_margin and crest is None:
                     crest = _crest(sc, seed)  # only when the support rises above the seed
                 merged = top_k > (top if crest is None else crest) + merge_margin
-            lengths.append(math.nan if merged else _moment_length(mo_k))
+            lengths.append(math.nan if merged else _strip_axes(mo_k)[0])
             if chosen is not None:
                 continue  # only the length at the higher levels (the track learns them)
             # The share of the weight next to foreign pixels.
@@ -874,7 +870,7 @@ class LedTracker:
             # A support that runs out along an edge of the body (a dim strip at the body's
             # end) is too wide for a strip: higher up it is the strip alone.
             ok = not merged and contact_k <= s.max_shape_contact
-            wide = ok and _moment_width(mo_k) > s.max_width_px
+            wide = ok and _strip_axes(mo_k)[1] > s.max_width_px
             if shape is None and ok and not wide:
                 shape = mo_k
             if (contact_k <= s.max_contact and not merged and not wide) or \
@@ -888,12 +884,7 @@ class LedTracker:
         # The centroid from that level; the strip's length, width and axis from the lowest
         # level that is mostly the strip alone (a higher one sees a shorter strip, and the
         # gates on length compare with lengths measured at ``rel_centroid``).
-        sm = shape if shape is not None else mo
-        c20, c02, c11 = sm["mu20"] / sm["m00"], sm["mu02"] / sm["m00"], sm["mu11"] / sm["m00"]
-        tr_ = c20 + c02
-        dd = math.sqrt(max((c20 - c02) ** 2 + 4 * c11 * c11, 0.0))
-        lam1, lam2 = max((tr_ + dd) / 2, 0.0), max((tr_ - dd) / 2, 0.0)
-        axis = 0.5 * math.atan2(2 * c11, c20 - c02)
+        length, width, axis = _strip_axes(shape if shape is not None else mo)
         area = cv2.countNonZero(sup)
         # Purity ΣE / ΣΔC over the support, both against the local background.
         e_sum = (m00 + (thr - e_loc) * area) / max(area, 1)
@@ -901,7 +892,7 @@ class LedTracker:
         sx, sy, sw, sh = cv2.boundingRect(sup)
         return _Blob(
             u=mo["m10"] / m00, v=mo["m01"] / m00, peak=peak, flux=m00, area=area,
-            length=_SQRT12 * math.sqrt(lam1), width=_SQRT12 * math.sqrt(lam2), axis=axis,
+            length=length, width=width, axis=axis,
             purity=e_sum / d_sum if d_sum > 0 else 0.0, contact=contact,
             touches_edge=sx == 0 or sy == 0 or sx + sw == w or sy + sh == h,
             level=level_k, level_lengths=tuple(lengths))
