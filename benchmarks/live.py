@@ -95,19 +95,11 @@ async def _emulate(dive: Path) -> None:
 
 async def _client(url: str) -> None:
     """A headless viewer tab: connect, send the camera message, read every frame until EOF."""
-    import msgspec
-    import viser
     import websockets
-    from viser import _messages as vm
-    from websockets.typing import Subprotocol
+    from viser_tab import open_tab
 
     frames = nbytes = 0
-    async with websockets.connect(url.replace("http://", "ws://"), max_size=None,
-                                  compression=None,
-                                  subprotocols=[Subprotocol(f"viser-v{viser.__version__}")]) as ws:
-        camera = vm.ViewerCameraMessage((1.0, 0.0, 0.0, 0.0), (5.0, -5.0, 2.0), 1.0, 0.01,
-                                        1000.0, 480, 640, (0.0, 0.0, -2.5), (0.0, 0.0, 1.0))
-        await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+    async with await open_tab(url) as ws:
         try:
             async for frame in ws:
                 frames += 1

@@ -107,19 +107,10 @@ def live_config(dive: Path, ep: dict[str, str], rec: Path, **viewer: Any) -> Any
 
 async def _viewer_client(url: str, stats: dict[str, Any]) -> None:
     """A browser tab's part: connect, send the camera, take every frame (until cancelled)."""
-    import msgspec
-    import viser
-    import websockets
-    from viser import _messages as vm
-    from websockets.typing import Subprotocol
+    from viser_tab import open_tab
 
     stats.update(frames=0, mb=0.0)
-    async with websockets.connect(url.replace("http://", "ws://"), max_size=None,
-                                  compression=None,
-                                  subprotocols=[Subprotocol(f"viser-v{viser.__version__}")]) as ws:
-        camera = vm.ViewerCameraMessage((1.0, 0.0, 0.0, 0.0), (5.0, -5.0, 2.0), 1.0, 0.01,
-                                        1000.0, 480, 640, (0.0, 0.0, -2.5), (0.0, 0.0, 1.0))
-        await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+    async with await open_tab(url) as ws:
         async for frame in ws:
             stats["frames"] += 1
             stats["mb"] += len(frame) / 1e6

@@ -49,19 +49,10 @@ def _points(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 async def _client(url: str, seconds: float) -> None:
     """Stand in for a browser tab: connect, send the camera message, count what arrives."""
-    import msgspec
-    import viser
-    import websockets
-    from viser import _messages as vm
-    from websockets.typing import Subprotocol
+    from viser_tab import open_tab
 
     t0 = time.perf_counter()
-    async with websockets.connect(url.replace("http://", "ws://"), max_size=None,
-                                  compression=None,
-                                  subprotocols=[Subprotocol(f"viser-v{viser.__version__}")]) as ws:
-        camera = vm.ViewerCameraMessage((1.0, 0.0, 0.0, 0.0), (5.0, -5.0, 2.0), 1.0, 0.01,
-                                        1000.0, 480, 640, (0.0, 0.0, -2.5), (0.0, 0.0, 1.0))
-        await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+    async with await open_tab(url) as ws:
         frames = nbytes = 0
         first_quiet: float | None = None
         last = time.perf_counter()

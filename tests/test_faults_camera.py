@@ -8,11 +8,11 @@ import asyncio
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+from waiting import until
 
 from evls.app import Daemon
 from evls.config import Config
@@ -25,13 +25,6 @@ from evls.sources.camera import LiveCamera
 from evls.video import encode_jpeg
 
 pytestmark = pytest.mark.timeout(120)
-
-
-async def _until(pred: Callable[[], bool], timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.01)
 
 
 def _grey_frames(n: int) -> tuple[list[bytes], list[float]]:
@@ -53,33 +46,33 @@ async def test_live_camera_through_a_stall_black_frames_and_a_disappearance() ->
     try:
         async with cam:
             task = asyncio.create_task(consume())
-            await _until(lambda: len(seen) >= 10)
+            await until(lambda: len(seen) >= 10)
             assert cam.status == "connected"
 
             # A stall: the status says so while it lasts, and it is counted when it ends.
             server.paused = True
-            await _until(lambda: cam.status.startswith("stalled"))
+            await until(lambda: cam.status.startswith("stalled"))
             statuses.add(cam.status.split(":")[0])
             n = len(seen)
             server.paused = False
-            await _until(lambda: len(seen) >= n + 5)
+            await until(lambda: len(seen) >= n + 5)
             assert cam.status == "connected" and cam.counters["stalls"] == 1
 
             # Black frames still arrive (they are frames); they are black.
             server.black = True
-            await _until(lambda: float(seen[-1].image.mean()) < 1.0)
+            await until(lambda: float(seen[-1].image.mean()) < 1.0)
             server.black = False
-            await _until(lambda: float(seen[-1].image.mean()) > 30.0)
+            await until(lambda: float(seen[-1].image.mean()) > 30.0)
 
             # The camera disappears: reconnecting, with backoff, until it is back.
             await server.unplug()
-            await _until(lambda: cam.status.startswith("reconnecting"))
+            await until(lambda: cam.status.startswith("reconnecting"))
             statuses.add("reconnecting")
-            await _until(lambda: cam.counters["open_failures"] >= 2)
+            await until(lambda: cam.counters["open_failures"] >= 2)
             n = len(seen)
             await server.replug()
             back = time.monotonic()
-            await _until(lambda: len(seen) >= n + 5)
+            await until(lambda: len(seen) >= n + 5)
             recovered_s = time.monotonic() - back
             counters = dict(cam.counters)
             task.cancel()
@@ -131,25 +124,25 @@ async def test_the_daemon_marks_fixes_lost_while_the_camera_fails_and_recovers(
         return p is not None and p.status == "ok" and daemon.camera_fault() is None
 
     async def script() -> None:
-        await _until(lambda: daemon.state.sources.get("camera") is not None)
+        await until(lambda: daemon.state.sources.get("camera") is not None)
         await camera.start()  # the camera's clock starts with the dive's
         start.set()
-        await _until(ok_lately, 30)
+        await until(ok_lately, 30)
         camera.black = True  # 3 s of black frames: predicted, then lost
         await asyncio.sleep(3.0)
         camera.black = False
-        await _until(ok_lately)
+        await until(ok_lately)
         camera.paused = True  # a stall: no frames, no rows; the panel says lost
-        await _until(lambda: (daemon.camera_fault() or "").startswith("stalled"))
+        await until(lambda: (daemon.camera_fault() or "").startswith("stalled"))
         panel.update(daemon._panel())
         camera.paused = False
-        await _until(ok_lately)
+        await until(ok_lately)
         await camera.unplug()  # the camera disappears for a while
-        await _until(lambda: (daemon.camera_fault() or "").startswith("reconnecting"))
+        await until(lambda: (daemon.camera_fault() or "").startswith("reconnecting"))
         panel["unplugged"] = daemon._panel()["fix"]
         await asyncio.sleep(1.0)
         await camera.replug()
-        await _until(ok_lately)
+        await until(ok_lately)
         stop.set()
 
     task = asyncio.create_task(script())

@@ -4,16 +4,16 @@ crash; and a recycled ``/dev/pts/N`` that belongs to someone else is never read.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import os
 import time
 import tty
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from waiting import take, until
 
 from evls.samples import Line
 from evls.sim.emulate import StablePty
@@ -25,25 +25,6 @@ pytestmark = pytest.mark.timeout(60)
 
 def sentence(k: int) -> bytes:
     return format_depth(DepthSentence(k, 1000 + 50 * k, 1013.0 + k, 18.0, 0.01 * k, 0)).encode()
-
-
-async def _until(pred: Callable[[], bool], timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.005)
-
-
-async def _take(src: LiveSerial, n: int, timeout: float = 10.0) -> list[Line]:
-    async def take() -> list[Line]:
-        out: list[Line] = []
-        async for line in src:
-            out.append(line)
-            if len(out) == n:
-                break
-        return out
-
-    return await asyncio.wait_for(take(), timeout)
 
 
 def _reasons(lines: list[Line]) -> Counter[str]:
@@ -101,34 +82,34 @@ async def test_a_device_that_vanishes_and_returns_through_its_stable_link(tmp_pa
     with _decoy_ptys() as decoys:
         try:
             async with src:
-                await _until(lambda: src.status == "connected")
+                await until(lambda: src.status == "connected")
                 stream = b""
                 for k, (raw, _) in enumerate(FAULTS):
                     stream += GOOD[k] + b"\r\n" + raw + b"\r\n"
                 assert dev.write(stream)
-                before = await _take(src, 2 * len(FAULTS))
+                before = await take(src, 2 * len(FAULTS))
                 assert dev.write(GOOD[5] + b"\r\n" + b"$PAVXD,0001")  # then a line cut off
 
                 # The cable is pulled mid-line.
-                assert [ln.raw for ln in await _take(src, 1)] == [GOOD[5]]
+                assert [ln.raw for ln in await take(src, 1)] == [GOOD[5]]
                 dev.close()
-                await _until(lambda: src.counters["disconnects"] == 1)
+                await until(lambda: src.counters["disconnects"] == 1)
                 assert src.status.startswith("reconnecting in ")
                 # Meanwhile another program opens a terminal: the kernel gives it the freed
                 # number, and it has bytes waiting that are not ours.
                 decoy = _open_decoy(decoys)
                 os.write(decoys[-1][0], b"$STOLEN*00\r\n" * 50)
                 # Absent long enough for the backoff to reach its 1 s cap.
-                await _until(lambda: src.counters["open_failures"] >= 5)
+                await until(lambda: src.counters["open_failures"] >= 5)
                 assert src.status.startswith("reconnecting in ")
 
                 # ... and it comes back: a new pty behind the same link.
                 second_pty = dev.open()
                 back = time.monotonic()
-                await _until(lambda: src.status == "connected")
+                await until(lambda: src.status == "connected")
                 reconnect_s = time.monotonic() - back
                 assert dev.write(b"".join(g + b"\r\n" for g in GOOD[:3]))
-                after = await _take(src, 3)
+                after = await take(src, 3)
                 counters = dict(src.counters)
         finally:
             dev.close()
@@ -157,12 +138,12 @@ async def test_a_raw_pty_path_is_not_reopened_once_its_number_is_recycled() -> N
     src = LiveSerial(path, reconnect_max_s=0.2)
     with _decoy_ptys() as decoys:
         async with src:
-            await _until(lambda: src.status == "connected")
+            await until(lambda: src.status == "connected")
             os.write(master, GOOD[0] + b"\r\n")
-            assert [ln.raw for ln in await _take(src, 1)] == [GOOD[0]]
+            assert [ln.raw for ln in await take(src, 1)] == [GOOD[0]]
             os.close(master)
             os.close(slave)
-            await _until(lambda: src.counters["disconnects"] == 1)
+            await until(lambda: src.counters["disconnects"] == 1)
             # Another program's terminals appear; the kernel hands out the lowest free number,
             # so one of them gets ours back.
             for _ in range(4):
@@ -173,7 +154,7 @@ async def test_a_raw_pty_path_is_not_reopened_once_its_number_is_recycled() -> N
             for decoy_master, _, _ in decoys:
                 os.write(decoy_master, b"$STOLEN*00\r\n" * 20)
             failures = src.counters["open_failures"]
-            await _until(lambda: src.counters["open_failures"] >= failures + 3)
+            await until(lambda: src.counters["open_failures"] >= failures + 3)
             status = src.status
             counters = dict(src.counters)
     assert "not reopened" in status and "stable link" in status, status

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import asyncio
 import random
-import time
-from collections.abc import Callable
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from tcp_peer import LocalServer
+from waiting import until
 
 from evls.config import SonarConfig
 from evls.samples import Chunk
@@ -47,14 +47,7 @@ PACKETS = [encode_return(r) for r in RETURNS]
 EXPECTED = [decode_return(p) for p in PACKETS]  # as quantised on the wire
 
 
-async def _until(pred: Callable[[], bool], timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.01)
-
-
-class _ScriptedHead:
+class _ScriptedHead(LocalServer):
     """An 831L stand-in on a real socket that answers each command as its script says.
 
     Actions: ``ok`` (one write), ``split`` (several writes, 5 ms apart), ``merged`` (this reply
@@ -70,8 +63,7 @@ class _ScriptedHead:
         self.complete: list[int] = []  # replies sent whole, in order
         self.connections = 0
         self.commands = 0
-        self.server: asyncio.Server | None = None
-        self.port = 0
+        super().__init__()
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.connections += 1
@@ -115,14 +107,6 @@ class _ScriptedHead:
         finally:
             writer.close()
 
-    async def start(self) -> None:
-        self.server = await asyncio.start_server(self._client, "127.0.0.1", 0)
-        self.port = self.server.sockets[0].getsockname()[1]
-
-    async def stop(self) -> None:
-        assert self.server is not None
-        self.server.close()
-        await self.server.wait_closed()
 
 
 async def test_a_misbehaving_head_is_survived_and_every_good_reply_recorded() -> None:
@@ -164,7 +148,7 @@ async def test_a_head_that_answers_slowly_but_in_time_is_not_timed_out() -> None
     src = LiveSonar(f"127.0.0.1:{head.port}", switch_command(CFG), timeout_s=1.0)
     try:
         async with src:
-            await _until(lambda: src.counters["returns"] == 4)
+            await until(lambda: src.counters["returns"] == 4)
             counters = dict(src.counters)
     finally:
         await head.stop()

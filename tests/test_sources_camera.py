@@ -7,12 +7,12 @@ import asyncio
 import itertools
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from waiting import until
 
 from evls.divefiles import write_camera_csv
 from evls.samples import Frame
@@ -43,13 +43,6 @@ def _make_dive(tmp: Path, n: int = 12) -> tuple[Path, list[float]]:
     times = [2.0 + SPACING_S * k for k in range(n)]  # a dive clock that does not start at 0
     write_camera_csv(tmp / "camera.csv", times)
     return video, times
-
-
-async def _until(pred: Callable[[], bool], timeout: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.01)
 
 
 async def test_file_camera_yields_every_frame_in_order_at_recorded_pace(tmp_path: Path) -> None:
@@ -122,7 +115,7 @@ async def test_live_camera_drops_old_frames_for_a_slow_consumer(tmp_path: Path) 
     threads = set(threading.enumerate())
     got: list[Frame] = []
     async with LiveCamera(str(video)) as cam:
-        await _until(lambda: cam.status == "connected")
+        await until(lambda: cam.status == "connected")
         async for frame in cam:
             got.append(frame)
             if len(got) == 5:
@@ -161,7 +154,7 @@ async def test_live_camera_without_a_device_reports_and_retries(tmp_path: Path) 
     threads = set(threading.enumerate())
     cam = LiveCamera(str(tmp_path / "no-such-camera.avi"), reconnect_max_s=0.2)
     async with cam:
-        await _until(lambda: cam.counters["open_failures"] >= 2)
+        await until(lambda: cam.counters["open_failures"] >= 2)
         assert cam.status.startswith("reconnecting in ")
         assert "cannot open" in cam.status
         assert cam.counters["frames"] == 0

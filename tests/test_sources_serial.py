@@ -10,13 +10,13 @@ import os
 import threading
 import time
 import tty
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from waiting import take, until
 
 from evls.divefiles import write_serial_log
-from evls.samples import Line
 from evls.sources.base import SourceError
 from evls.sources.serial import FileSerial, LiveSerial
 from evls.wire.nmea import DepthSentence, format_depth
@@ -26,25 +26,6 @@ pytestmark = pytest.mark.timeout(30)
 
 def _sentence(k: int) -> bytes:
     return format_depth(DepthSentence(k, 1000 + 50 * k, 1013.0 + k, 18.0, 0.01 * k, 0)).encode()
-
-
-async def _until(pred: Callable[[], bool], timeout: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.01)
-
-
-async def _take(src: LiveSerial, n: int, timeout: float = 5.0) -> list[Line]:
-    async def take() -> list[Line]:
-        out: list[Line] = []
-        async for line in src:
-            out.append(line)
-            if len(out) == n:
-                break
-        return out
-
-    return await asyncio.wait_for(take(), timeout)
 
 
 @pytest.fixture
@@ -64,14 +45,14 @@ async def test_pty_lines_come_out_whole_stamped_and_as_received(pty_pair: tuple[
     overlong = b"$" + b"A" * 300
     async with LiveSerial(path, stall_s=10.0) as src:
         # pyserial flushes the input buffer when it opens the port, so write only after that.
-        await _until(lambda: src.status == "connected")
+        await until(lambda: src.status == "connected")
         sent = [_sentence(k) for k in range(5)]
         before = time.monotonic()
         os.write(master, sent[0] + b"\r\n" + sent[1][:10])  # a line split across writes
         await asyncio.sleep(0.05)
         os.write(master, sent[1][10:] + b"\r\n" + sent[2] + b"\n" + garbage + b"\r\n")
         os.write(master, overlong + b"\r\n" + b"\r\n" + sent[3] + b"\r\n" + sent[4] + b"\r\n")
-        lines = await _take(src, 7)
+        lines = await take(src, 7)
         after = time.monotonic()
         assert src.counters["lines"] == 7
         assert src.counters["bytes"] > 300
@@ -85,10 +66,10 @@ async def test_pty_lines_come_out_whole_stamped_and_as_received(pty_pair: tuple[
 
 async def test_loop_url_lines(tmp_path: Path) -> None:
     async with LiveSerial("loop://") as src:
-        await _until(lambda: src.status == "connected")
+        await until(lambda: src.status == "connected")
         assert src.write(b"$A*00\r\nhalf")
         assert src.write(b" a line\n\r\n$B*00\r\n")
-        lines = await _take(src, 3)
+        lines = await take(src, 3)
     assert [ln.raw for ln in lines] == [b"$A*00", b"half a line", b"$B*00"]
     assert not src.write(b"closed")  # the port is gone after the source closed
 
@@ -96,11 +77,11 @@ async def test_loop_url_lines(tmp_path: Path) -> None:
 async def test_stall_shows_and_is_counted(pty_pair: tuple[int, str]) -> None:
     master, path = pty_pair
     async with LiveSerial(path, stall_s=0.2) as src:
-        await _until(lambda: src.status == "connected")
-        await _until(lambda: src.status.startswith("stalled"))
+        await until(lambda: src.status == "connected")
+        await until(lambda: src.status.startswith("stalled"))
         assert src.counters["stalls"] == 0  # counted when the gap ends
         os.write(master, _sentence(0) + b"\r\n")
-        await _take(src, 1)
+        await take(src, 1)
         assert src.status == "connected"
         assert src.counters["stalls"] == 1
 
@@ -108,14 +89,14 @@ async def test_stall_shows_and_is_counted(pty_pair: tuple[int, str]) -> None:
 async def test_vanished_pty_reports_reconnecting(pty_pair: tuple[int, str]) -> None:
     master, path = pty_pair
     async with LiveSerial(path) as src:
-        await _until(lambda: src.status == "connected")
+        await until(lambda: src.status == "connected")
         os.write(master, _sentence(0) + b"\r\n" + b"$PAVXD,partial")
-        assert (await _take(src, 1))[0].raw == _sentence(0)
+        assert (await take(src, 1))[0].raw == _sentence(0)
         os.close(master)  # the device goes away mid-line
-        await _until(lambda: src.counters["disconnects"] == 1)
+        await until(lambda: src.counters["disconnects"] == 1)
         assert src.status.startswith("reconnecting in ")
         # The pty is gone for good (a new one would have a new path): the source keeps trying.
-        await _until(lambda: src.counters["open_failures"] >= 1)
+        await until(lambda: src.counters["open_failures"] >= 1)
         assert src.status.startswith("reconnecting in ")
     assert src.counters["lines"] == 1  # the partial line was discarded, not passed on
 
@@ -159,21 +140,21 @@ async def test_socket_device_that_returns_is_reconnected() -> None:
     src = LiveSerial(f"socket://127.0.0.1:{server.port}")
     try:
         async with src:
-            await _until(lambda: server.connections == 1 and src.status == "connected")
+            await until(lambda: server.connections == 1 and src.status == "connected")
             await server.send(_sentence(0) + b"\r\n" + _sentence(1) + b"\r\n")
-            first = await _take(src, 2)
+            first = await take(src, 2)
             await server.stop()  # the device vanishes
-            await _until(lambda: src.counters["disconnects"] == 1)
+            await until(lambda: src.counters["disconnects"] == 1)
             assert src.status.startswith("reconnecting in ")
             # Refused while it is down, long enough for the backoff to reach its 1 s cap.
-            await _until(lambda: src.counters["open_failures"] >= 5)
+            await until(lambda: src.counters["open_failures"] >= 5)
             await server.start()  # ... and comes back on the same port
             back = time.monotonic()
-            await _until(lambda: server.connections == 2 and src.status == "connected")
+            await until(lambda: server.connections == 2 and src.status == "connected")
             assert time.monotonic() - back < 2.0  # the cap bounds how late we notice
             assert src.counters["reconnects"] == 1
             await server.send(_sentence(2) + b"\r\n")
-            second = await _take(src, 1)
+            second = await take(src, 1)
     finally:
         await server.stop()
     assert [ln.raw for ln in first + second] == [_sentence(k) for k in range(3)]
@@ -182,7 +163,7 @@ async def test_socket_device_that_returns_is_reconnected() -> None:
 
 async def test_unopenable_device_retries_without_crashing(tmp_path: Path) -> None:
     async with LiveSerial(str(tmp_path / "ttyUSB9"), reconnect_max_s=0.2) as src:
-        await _until(lambda: src.counters["open_failures"] >= 3)
+        await until(lambda: src.counters["open_failures"] >= 3)
         assert src.status.startswith("reconnecting in ")
         assert "cannot open" in src.status
 

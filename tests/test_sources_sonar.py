@@ -10,6 +10,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from tcp_peer import LocalServer
+from waiting import until
 
 from evls.config import SonarConfig
 from evls.divefiles import write_sonar_bin
@@ -34,13 +36,6 @@ def _ret(k: int) -> SonarReturn:
 
 
 PACKETS = [encode_return(_ret(k)) for k in range(12)]
-
-
-async def _until(pred: Callable[[], bool], timeout: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.01)
 
 
 def _make_dive(tmp: Path) -> None:
@@ -82,7 +77,7 @@ async def test_against_the_emulator_one_reply_per_command_and_every_byte(tmp_pat
             chunks = await _collect(src, lambda: src.counters["returns"] == len(PACKETS),
                                     check=one_outstanding)
             # The next command goes out at once; the recording has no reply left for it.
-            await _until(lambda: emu.stats.sonar_commands == len(PACKETS) + 1)
+            await until(lambda: emu.stats.sonar_commands == len(PACKETS) + 1)
             counters = dict(src.counters)
     finally:
         stop.set()
@@ -99,7 +94,7 @@ async def test_against_the_emulator_one_reply_per_command_and_every_byte(tmp_pat
     assert src.status == "closed"
 
 
-class _FlakyHead:
+class _FlakyHead(LocalServer):
     """An 831L stand-in: on its first connection it sends half a reply and goes silent; after
     that it answers ``answers`` commands with whole replies, then stays silent."""
 
@@ -108,8 +103,7 @@ class _FlakyHead:
         self.connections = 0
         self.commands: list[bytes] = []
         self.sent = bytearray()
-        self.server: asyncio.Server | None = None
-        self.port = 0
+        super().__init__()
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.connections += 1
@@ -136,14 +130,6 @@ class _FlakyHead:
         finally:
             writer.close()
 
-    async def start(self) -> None:
-        self.server = await asyncio.start_server(self._client, "127.0.0.1", 0)
-        self.port = self.server.sockets[0].getsockname()[1]
-
-    async def stop(self) -> None:
-        assert self.server is not None
-        self.server.close()
-        await self.server.wait_closed()
 
 
 async def test_a_head_that_stalls_mid_packet_is_timed_out_and_reconnected() -> None:
@@ -155,7 +141,7 @@ async def test_a_head_that_stalls_mid_packet_is_timed_out_and_reconnected() -> N
         async with src:
             chunks = await _collect(src, lambda: src.counters["returns"] == 3)
             # Reply 3 is in; command 4 goes out and is not answered.
-            await _until(lambda: len(head.commands) == 5)
+            await until(lambda: len(head.commands) == 5)
             counters = dict(src.counters)
     finally:
         await head.stop()
@@ -179,7 +165,7 @@ async def test_no_head_reports_and_retries() -> None:
     probe.close()
     await probe.wait_closed()  # nothing listens on this port now
     async with LiveSonar(f"127.0.0.1:{port}", switch_command(CFG), reconnect_max_s=0.2) as src:
-        await _until(lambda: src.counters["connect_failures"] >= 3)
+        await until(lambda: src.counters["connect_failures"] >= 3)
         assert src.status.startswith("reconnecting in ")
         assert "cannot connect" in src.status
         assert src.counters["commands"] == 0
