@@ -129,6 +129,7 @@ class PoseConfig(_Section):
     """``[pose]``: how LED pixels become a position."""
 
     method: Literal["refractive", "cube"] = "refractive"
+    predict_s: Annotated[float, Field(gt=0, le=10)] = 0.6
 
 
 class TankConfig(_Section):

@@ -239,6 +239,7 @@ class Pipeline:
             density_kg_m3=cfg.water.density_kg_m3,
             surface_mbar=cfg.water.surface_mbar,
             depth_sensor=cfg.vehicle.depth_sensor,
+            predict_s=cfg.pose.predict_s,
         ))
         for line in self._pre_fusion:
             self._on_line(line)

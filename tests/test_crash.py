@@ -76,10 +76,13 @@ async def test_sigkill_mid_run_loses_at_most_the_last_second(small_dive: Path,
         await emu
     assert not (rec / "summary.json").exists()  # it really died mid-run
 
-    # Every serial line the emulator wrote more than a second before the kill is recorded.
-    origin = emulator._start - emulator.rec.t0  # the emulator's clock: written at origin + t
+    # Every serial line the emulator wrote more than a second before the kill is recorded
+    # (when it wrote it: a busy test process writes later than the recorded pace), from the
+    # first line the daemon read on (lines written before its reader opened the pty are not a
+    # crash's loss).
     recorded = {raw for _, raw in read_serial_log(rec / "serial.log").rows}
-    written = [(origin + t, raw) for t, raw in emulator.rec.serial if origin + t < killed_at]
+    first = min(tw for tw, raw in emulator.serial_writes if raw in recorded)
+    written = [(tw, raw) for tw, raw in emulator.serial_writes if first <= tw < killed_at]
     missing = [w for w, raw in written if raw not in recorded]
     assert written and len(missing) < len(written)
     newest_kept = max(w for w, raw in written if raw in recorded)

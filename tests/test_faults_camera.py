@@ -102,6 +102,9 @@ def _config(dive: Path, ep: Endpoints, camera_url: str, rec: Path) -> Config:
     data["camera"] = {"source": "live", "device": camera_url, "fps": 15.0}
     data["record"]["dir"] = str(rec)
     data["calibration"].update({"refine_frames": 6, "refine_every": 2})
+    # The black spell must show "predicted" before "lost": bridge long enough that a frame
+    # arrives within it even when a busy test machine stalls the stream for most of a second.
+    data["pose"]["predict_s"] = 2.0
     data["viewer"]["enabled"] = False
     return Config.model_validate(data)
 

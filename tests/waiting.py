@@ -18,7 +18,7 @@ async def until(pred: Callable[[], bool], timeout: float = 15.0) -> None:
     deadline = time.monotonic() + timeout
     while not pred():
         assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.005)
+        await asyncio.sleep(0.01)
 
 
 async def take(src: AsyncIterable[T], n: int, timeout: float = 10.0) -> list[T]:

@@ -34,6 +34,7 @@ import sys
 import tempfile
 import time
 import tty
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -45,6 +46,7 @@ logger = logging.getLogger(__name__)
 
 COMMAND_LEN = 27
 MAX_COMMAND_BUFFER = 4096  # a client that sends this much without a frame is sending garbage
+SERIAL_WRITES_KEPT = 100_000  # DiveEmulator.serial_writes keeps this many of the newest lines
 
 
 @dataclass
@@ -203,6 +205,9 @@ class DiveEmulator:
         self.period_s = loop_period_s(self.dive)
         """One pass of the dive, s (the loop's schedule)."""
         self.stats = EmulatorStats(recorded_bad_packets=self.rec.bad_packets)
+        #: The newest serial lines as written to the pty: (time.monotonic() of the write,
+        #: line). A busy process writes them later than the recorded pace says.
+        self.serial_writes: deque[tuple[float, bytes]] = deque(maxlen=SERIAL_WRITES_KEPT)
         self._start = 0.0
         self._pass = asyncio.Event()  # set (and replaced) when a new pass starts
         self._next_reply = 0
@@ -224,6 +229,7 @@ class DiveEmulator:
                 await asyncio.sleep(wait)
             if self.serial.write(raw + b"\r\n"):
                 self.stats.serial_lines += 1
+                self.serial_writes.append((time.monotonic(), raw))
             else:
                 self.stats.serial_dropped += 1  # unplugged, or nobody reads: the UART overruns
 
