@@ -489,17 +489,62 @@ def _flood(img: Arr, seed: tuple[int, int], thr: float) -> U8Image:
     return mask[1:-1, 1:-1]
 
 
+def _bgr(ch: tuple[int, int, int], own: float, o1: float, o2: float) -> tuple[float, ...]:
+    """A per-channel value (a cv2 scalar, BGR order) from the values of the LED's channel
+    and the two others (``ch``: their BGR indices)."""
+    out = [0.0, 0.0, 0.0, 0.0]
+    out[ch[0]], out[ch[1]], out[ch[2]] = own, o1, o2
+    return tuple(out)
+
+
+_I16 = (-32768, 32767)
+_U8_MAX = (255.0, 255.0, 255.0, 0.0)
+_F32_MAX = (float(np.finfo(np.float32).max),) * 3 + (0.0,)
+
+
+def _above(x: float) -> float:
+    """The least float32 strictly greater than ``x`` (``cv2.inRange`` bounds are inclusive)."""
+    return float(np.nextafter(np.float32(x), np.float32(np.inf)))
+
+
+@dataclass(frozen=True)
+class _Bounds:
+    """The ``cv2.inRange`` bounds (BGR scalars) of one colour's per-pixel tests, from the
+    settings. Window values are whole DN, so "> x" is "≥ ⌊x⌋ + 1"."""
+
+    white_lo: tuple[float, ...]  # on the 3×3 mean: both other channels ≥ saturation_dn
+    pigment_lo: tuple[float, ...]  # on it against the background: own > pigment_dn, …
+    pigment_hi: tuple[float, ...]  # … both others < −pigment_dn
+    clipped_lo: tuple[float, ...]  # on the 3×3 mean: own ≥ alien_max_dn
+    lit_lo: tuple[float, ...]  # on it against the local background (float): all > alien_dn
+
+    @staticmethod
+    def of(ch: tuple[int, int, int], s: TrackerSettings) -> _Bounds:
+        pig = math.floor(s.pigment_dn) + 1
+        lit = _above(s.alien_dn)
+        return _Bounds(white_lo=_bgr(ch, 0, s.saturation_dn, s.saturation_dn),
+                       pigment_lo=_bgr(ch, pig, _I16[0], _I16[0]),
+                       pigment_hi=_bgr(ch, _I16[1], -pig, -pig),
+                       clipped_lo=_bgr(ch, math.ceil(s.alien_max_dn), 0, 0),
+                       lit_lo=(lit, lit, lit, 0.0))
+
+
 @dataclass
 class _Planes:
     """A window (or a box of it) prepared for measurement, all from its 3×3 mean.
 
-    ``uc``: the LED's channel (uint8, absolute); ``own``, ``p1``, ``p2``: the LED's channel
-    and the two others against the window background (int16, DN); ``score`` = own −
-    max(p1, p2), the colour excess, 0 on foreign pixels; ``bad``: the foreign pixels (0/255),
-    or None if there are none.
+    ``vb``: the 3×3 mean itself (uint8 BGR); ``rel``: it against the window background
+    (int16 BGR, DN); ``ch``: the LED's channel and the two others (indices into BGR);
+    ``bounds``: that colour's per-pixel test bounds;
+    ``own``, ``p1``, ``p2``: those three planes of ``rel``; ``score`` = own − max(p1, p2),
+    the colour excess, 0 on foreign pixels; ``bad``: the foreign pixels (0/255), or None if
+    there are none.
     """
 
-    uc: Arr
+    vb: Arr
+    rel: Arr
+    ch: tuple[int, int, int]
+    bounds: _Bounds
     own: Arr
     p1: Arr
     p2: Arr
@@ -513,8 +558,8 @@ class _Planes:
         bad = None if self.bad is None else self.bad[sl]
         if bad is not None and not cv2.countNonZero(bad):
             bad = None
-        return _Planes(self.uc[sl], self.own[sl], self.p1[sl], self.p2[sl], self.score[sl],
-                       bad)
+        return _Planes(self.vb[sl], self.rel[sl], self.ch, self.bounds, self.own[sl],
+                       self.p1[sl], self.p2[sl], self.score[sl], bad)
 
 
 def _innovation(b: _Blob, tk: _Track, t: float) -> float:
@@ -575,6 +620,7 @@ class LedTracker:
         self._glare_kernel = np.ones((2 * settings.glare_margin_px + 1,) * 2, np.uint8)
         self._nms_kernel = np.ones((3, 3), np.uint8)
         self._gauss: dict[tuple[float, int], F32Array] = {}
+        self._bounds = {c: _Bounds.of(ch, settings) for c, ch in _CHANNELS.items()}
         self._background: U8Image | None = None
         self._bg_invalid: U8Image | None = None
         self._frames = 0
@@ -677,47 +723,42 @@ class LedTracker:
         # Everything works on the 3×3 mean of the window (against sensor noise). A box
         # filter is point-symmetric, so it does not move a centroid.
         vb = cv2.blur(view, (3, 3), borderType=cv2.BORDER_REPLICATE)
-        planes = cv2.split(vb)
+        s = self.settings
+        bg = _border_background(view)
+        # Foreign pixels, which no LED light can make and which therefore can neither seed
+        # nor join an LED: white (glare: both other channels near clipping), and "pigment" —
+        # this colour, but darker than the water in both other channels. An LED adds light to
+        # what is behind it; a red tape in air replaces the blue-green water with a surface
+        # that absorbs green and blue. Each test is one inRange over the three channels.
+        bounds = self._bounds[colour]
+        white = cv2.inRange(vb, bounds.white_lo, _U8_MAX)
         if self._background is not None and (
                 self._bg_invalid is None
                 or not cv2.countNonZero(self._bg_invalid[y0:y1, x0:x1])):
             # Against the static scene pixel by pixel (a tape beside the strip cancels), less
             # the window border's median of that difference (exposure, the water's drift).
             d = cv2.subtract(vb, self._background[y0:y1, x0:x1], dtype=cv2.CV_16S)
-            off = _border_background(d)
-            dp = cv2.split(d)
-            pc = _subs(dp[ci], float(off[ci]), cv2.CV_16S)
-            p1 = _subs(dp[o1], float(off[o1]), cv2.CV_16S)
-            p2 = _subs(dp[o2], float(off[o2]), cv2.CV_16S)
+            rel = cv2.subtract(d, (*_border_background(d).tolist(), 0.0), dtype=cv2.CV_16S)
             # Darker than the window's level too, for "pigment" below: the vehicle's body is
             # darker than the static scene it covers (a caustic pool on the floor), not a tape.
-            bg = _border_background(view)
-            dark_w = cv2.max(_subs(planes[o1], float(bg[o1]), cv2.CV_16S),
-                             _subs(planes[o2], float(bg[o2]), cv2.CV_16S))
+            dark = cv2.inRange(vb, (0, 0, 0, 0), _bgr(
+                (ci, o1, o2), 255, math.ceil(float(bg[o1]) - s.pigment_dn) - 1,
+                math.ceil(float(bg[o2]) - s.pigment_dn) - 1))
         else:
-            bg = _border_background(view)
-            pc = _subs(planes[ci], float(bg[ci]), cv2.CV_16S)
-            p1 = _subs(planes[o1], float(bg[o1]), cv2.CV_16S)
-            p2 = _subs(planes[o2], float(bg[o2]), cv2.CV_16S)
-            dark_w = None
-        others = cv2.max(p1, p2)
-        score = cv2.subtract(pc, others)
-        # Foreign pixels, which no LED light can make and which therefore can neither seed
-        # nor join an LED: white (glare: both other channels near clipping), and "pigment" —
-        # this colour, but darker than the water in both other channels. An LED adds light to
-        # what is behind it; a red tape in air replaces the blue-green water with a surface
-        # that absorbs green and blue.
-        s = self.settings
-        pigment = cv2.bitwise_and(_cmps(others, -s.pigment_dn, cv2.CMP_LT),
-                                  _cmps(pc, s.pigment_dn, cv2.CMP_GT))
-        if dark_w is not None:
-            pigment = cv2.bitwise_and(pigment, _cmps(dark_w, -s.pigment_dn, cv2.CMP_LT))
-        bad = cv2.bitwise_or(
-            _cmps(cv2.min(planes[o1], planes[o2]), s.saturation_dn, cv2.CMP_GE), pigment)
+            rel = cv2.subtract(vb, (*bg.tolist(), 0.0), dtype=cv2.CV_16S)
+            dark = None
+        pigment = cv2.inRange(rel, bounds.pigment_lo, bounds.pigment_hi)
+        if dark is not None:
+            pigment = cv2.bitwise_and(pigment, dark)
+        bad = cv2.bitwise_or(white, pigment)
+        planes = cv2.split(rel)
+        pc, p1, p2 = planes[ci], planes[o1], planes[o2]
+        score = cv2.subtract(pc, cv2.max(p1, p2))
         n_bad = cv2.countNonZero(bad)
         if n_bad:
             score = cv2.bitwise_and(score, score, mask=cv2.bitwise_not(bad))
-        win = _Planes(planes[ci], pc, p1, p2, score, bad if n_bad else None)
+        win = _Planes(vb, rel, (ci, o1, o2), bounds, pc, p1, p2, score,
+                      bad if n_bad else None)
         wh, ww = y1 - y0, x1 - x0
         if target is not None and ring is None:
             # Track mode: the seed is the peak of the score weighted by a Gaussian around
@@ -810,11 +851,11 @@ class LedTracker:
         core = _flood(sc, seed, 0.5 * top)
         cx, cy, cw, ch = cv2.boundingRect(core)
         h, w = core.shape
-        ring = _rect_ring(cv2.merge((p.own, p.p1, p.p2)), cx, cy, cw, ch, 3, 6)
+        ring = _rect_ring(p.rel, cx, cy, cw, ch, 3, 6)
         bad = p.bad
         if ring.shape[0] >= 8:
             kk = ring.shape[0] // 2
-            rbg = np.partition(ring, kk, axis=0)[kk].astype(np.float64)  # own, o1, o2
+            rbg = np.partition(ring, kk, axis=0)[kk][list(p.ch)].astype(np.float64)  # own, o1, o2
             e_loc = float(rbg[0] - max(rbg[1], rbg[2]))
             d_loc = float(rbg[0])
             alien = self._alien(p, core, rbg)
@@ -834,7 +875,7 @@ class LedTracker:
         near = cv2.dilate(bad, self._glare_kernel) if bad is not None else None
         crest: float | None = None
         merge_margin = s.merge_margin_dn + s.merge_margin_rel * peak
-        shape: dict[str, float] | None = None
+        shape: tuple[float, float, float] | None = None  # length, width, axis
         chosen: tuple[int, float, dict[str, float], Arr, float] | None = None
         lengths: list[float] = []
         # Levels are fractions of the peak over the higher of the two backgrounds: the ring's
@@ -861,7 +902,8 @@ class LedTracker:
                 if top_k > top + merge_margin and crest is None:
                     crest = _crest(sc, seed)  # only when the support rises above the seed
                 merged = top_k > (top if crest is None else crest) + merge_margin
-            lengths.append(math.nan if merged else _strip_axes(mo_k)[0])
+            axes_k = None if merged else _strip_axes(mo_k)
+            lengths.append(math.nan if axes_k is None else axes_k[0])
             if chosen is not None:
                 continue  # only the length at the higher levels (the track learns them)
             # The share of the weight next to foreign pixels.
@@ -869,10 +911,10 @@ class LedTracker:
                 cv2.sumElems(cv2.bitwise_and(wgt, wgt, mask=near))[0]) / mo_k["m00"]
             # A support that runs out along an edge of the body (a dim strip at the body's
             # end) is too wide for a strip: higher up it is the strip alone.
-            ok = not merged and contact_k <= s.max_shape_contact
-            wide = ok and _strip_axes(mo_k)[1] > s.max_width_px
+            ok = axes_k is not None and contact_k <= s.max_shape_contact
+            wide = ok and axes_k[1] > s.max_width_px
             if shape is None and ok and not wide:
-                shape = mo_k
+                shape = axes_k
             if (contact_k <= s.max_contact and not merged and not wide) or \
                     k == len(s.raised_levels):
                 chosen = (k, thr_k, mo_k, sup_k, contact_k)
@@ -884,7 +926,7 @@ class LedTracker:
         # The centroid from that level; the strip's length, width and axis from the lowest
         # level that is mostly the strip alone (a higher one sees a shorter strip, and the
         # gates on length compare with lengths measured at ``rel_centroid``).
-        length, width, axis = _strip_axes(shape if shape is not None else mo)
+        length, width, axis = shape if shape is not None else _strip_axes(mo)
         area = cv2.countNonZero(sup)
         # Purity ΣE / ΣΔC over the support, both against the local background.
         e_sum = (m00 + (thr - e_loc) * area) / max(area, 1)
@@ -909,17 +951,18 @@ class LedTracker:
         are exempt (clipping inflates the ratio).
         """
         s = self.settings
-        # Cheap bound first: no pixel can be alien unless both other channels rise by more
-        # than alien_dn somewhere (the green LED's own light is nearly red-free).
-        _, hi, _, _ = cv2.minMaxLoc(cv2.min(p.p1, p.p2))
-        if hi - min(rbg[1], rbg[2]) <= s.alien_dn:
+        # Against the local background; the test "lit in all three channels" first, as one
+        # inRange: where it finds too few pixels there can be no alien light (it is a part
+        # of the test), and nothing else need be computed.
+        q = cv2.subtract(p.rel, _bgr(p.ch, *rbg.tolist()), dtype=cv2.CV_32F)
+        up = cv2.inRange(q, p.bounds.lit_lo, _F32_MAX)
+        if cv2.countNonZero(up) < s.alien_min_px:
             return None
-        own = _subs(p.own, float(rbg[0]), cv2.CV_32F)
-        q1 = _subs(p.p1, float(rbg[1]), cv2.CV_32F)
-        q2 = _subs(p.p2, float(rbg[2]), cv2.CV_32F)
+        planes = cv2.split(q)
+        own, q1, q2 = planes[p.ch[0]], planes[p.ch[1]], planes[p.ch[2]]
         oth = cv2.max(q1, q2)
         lit = _cmps(own, s.alien_dn, cv2.CMP_GT)
-        clipped = _cmps(p.uc, s.alien_max_dn, cv2.CMP_GE)
+        clipped = cv2.inRange(p.vb, p.bounds.clipped_lo, _U8_MAX)
         if cv2.countNonZero(clipped):
             lit = cv2.bitwise_and(lit, cv2.bitwise_not(cv2.dilate(clipped, self._nms_kernel)))
         unsat = cv2.bitwise_and(lit, lit, mask=core)
@@ -931,9 +974,8 @@ class LedTracker:
             rho = s.alien_ratio_default
         lim = min(max(rho + s.alien_margin, s.alien_ratio_min), s.alien_ratio_max)
         excess = cv2.addWeighted(oth, 1.0, own, -lim, 0.0)
-        alien = cv2.bitwise_and(
-            cv2.bitwise_and(lit, _cmps(cv2.min(q1, q2), s.alien_dn, cv2.CMP_GT)),
-            _cmps(excess, s.alien_margin_dn, cv2.CMP_GT))
+        alien = cv2.bitwise_and(cv2.bitwise_and(lit, up),
+                                _cmps(excess, s.alien_margin_dn, cv2.CMP_GT))
         # A glint's halo or a tape's band covers many pixels; a pixel or two inside the
         # strip's own core are its colour's noise, not a cover.
         return alien if cv2.countNonZero(alien) >= s.alien_min_px else None
