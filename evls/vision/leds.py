@@ -499,12 +499,7 @@ def _bgr(ch: tuple[int, int, int], own: float, o1: float, o2: float) -> tuple[fl
 
 _I16 = (-32768, 32767)
 _U8_MAX = (255.0, 255.0, 255.0, 0.0)
-_F32_MAX = (float(np.finfo(np.float32).max),) * 3 + (0.0,)
-
-
-def _above(x: float) -> float:
-    """The least float32 strictly greater than ``x`` (``cv2.inRange`` bounds are inclusive)."""
-    return float(np.nextafter(np.float32(x), np.float32(np.inf)))
+_I16_MAX = (32767.0, 32767.0, 32767.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -516,17 +511,16 @@ class _Bounds:
     pigment_lo: tuple[float, ...]  # on it against the background: own > pigment_dn, …
     pigment_hi: tuple[float, ...]  # … both others < −pigment_dn
     clipped_lo: tuple[float, ...]  # on the 3×3 mean: own ≥ alien_max_dn
-    lit_lo: tuple[float, ...]  # on it against the local background (float): all > alien_dn
+    lit_dn: int  # lit: all channels > alien_dn above the local background, i.e. ≥ this
 
     @staticmethod
     def of(ch: tuple[int, int, int], s: TrackerSettings) -> _Bounds:
         pig = math.floor(s.pigment_dn) + 1
-        lit = _above(s.alien_dn)
         return _Bounds(white_lo=_bgr(ch, 0, s.saturation_dn, s.saturation_dn),
                        pigment_lo=_bgr(ch, pig, _I16[0], _I16[0]),
                        pigment_hi=_bgr(ch, _I16[1], -pig, -pig),
                        clipped_lo=_bgr(ch, math.ceil(s.alien_max_dn), 0, 0),
-                       lit_lo=(lit, lit, lit, 0.0))
+                       lit_dn=math.floor(s.alien_dn) + 1)
 
 
 @dataclass
@@ -535,19 +529,15 @@ class _Planes:
 
     ``vb``: the 3×3 mean itself (uint8 BGR); ``rel``: it against the window background
     (int16 BGR, DN); ``ch``: the LED's channel and the two others (indices into BGR);
-    ``bounds``: that colour's per-pixel test bounds;
-    ``own``, ``p1``, ``p2``: those three planes of ``rel``; ``score`` = own − max(p1, p2),
-    the colour excess, 0 on foreign pixels; ``bad``: the foreign pixels (0/255), or None if
-    there are none.
+    ``bounds``: that colour's per-pixel test bounds; ``score``: the colour excess of ``rel``,
+    own − max(other two), 0 on foreign pixels; ``bad``: the foreign pixels (0/255), or None
+    if there are none.
     """
 
     vb: Arr
     rel: Arr
     ch: tuple[int, int, int]
     bounds: _Bounds
-    own: Arr
-    p1: Arr
-    p2: Arr
     score: Arr
     bad: Arr | None
 
@@ -558,8 +548,7 @@ class _Planes:
         bad = None if self.bad is None else self.bad[sl]
         if bad is not None and not cv2.countNonZero(bad):
             bad = None
-        return _Planes(self.vb[sl], self.rel[sl], self.ch, self.bounds, self.own[sl],
-                       self.p1[sl], self.p2[sl], self.score[sl], bad)
+        return _Planes(self.vb[sl], self.rel[sl], self.ch, self.bounds, self.score[sl], bad)
 
 
 def _innovation(b: _Blob, tk: _Track, t: float) -> float:
@@ -751,14 +740,13 @@ class LedTracker:
         if dark is not None:
             pigment = cv2.bitwise_and(pigment, dark)
         bad = cv2.bitwise_or(white, pigment)
-        planes = cv2.split(rel)
-        pc, p1, p2 = planes[ci], planes[o1], planes[o2]
-        score = cv2.subtract(pc, cv2.max(p1, p2))
+        # On the channels as strided views (a cv2.split costs more than the arithmetic).
+        score = np.maximum(rel[..., o1], rel[..., o2])
+        np.subtract(rel[..., ci], score, out=score)  # |values| ≤ 510: no overflow
         n_bad = cv2.countNonZero(bad)
         if n_bad:
             score = cv2.bitwise_and(score, score, mask=cv2.bitwise_not(bad))
-        win = _Planes(vb, rel, (ci, o1, o2), bounds, pc, p1, p2, score,
-                      bad if n_bad else None)
+        win = _Planes(vb, rel, (ci, o1, o2), bounds, score, bad if n_bad else None)
         wh, ww = y1 - y0, x1 - x0
         if target is not None and ring is None:
             # Track mode: the seed is the peak of the score weighted by a Gaussian around
@@ -930,7 +918,7 @@ class LedTracker:
         area = cv2.countNonZero(sup)
         # Purity ΣE / ΣΔC over the support, both against the local background.
         e_sum = (m00 + (thr - e_loc) * area) / max(area, 1)
-        d_sum = float(cv2.mean(p.own, sup)[0]) - d_loc
+        d_sum = float(cv2.mean(p.rel, sup)[p.ch[0]]) - d_loc
         sx, sy, sw, sh = cv2.boundingRect(sup)
         return _Blob(
             u=mo["m10"] / m00, v=mo["m01"] / m00, peak=peak, flux=m00, area=area,
@@ -954,11 +942,12 @@ class LedTracker:
         # Against the local background; the test "lit in all three channels" first, as one
         # inRange: where it finds too few pixels there can be no alien light (it is a part
         # of the test), and nothing else need be computed.
-        q = cv2.subtract(p.rel, _bgr(p.ch, *rbg.tolist()), dtype=cv2.CV_32F)
-        up = cv2.inRange(q, p.bounds.lit_lo, _F32_MAX)
+        # (``rbg`` is a median of whole DN: whole DN too.)
+        bg = _bgr(p.ch, *rbg.tolist())
+        up = cv2.inRange(p.rel, tuple(b + p.bounds.lit_dn for b in bg), _I16_MAX)
         if cv2.countNonZero(up) < s.alien_min_px:
             return None
-        planes = cv2.split(q)
+        planes = cv2.split(cv2.subtract(p.rel, bg, dtype=cv2.CV_32F))
         own, q1, q2 = planes[p.ch[0]], planes[p.ch[1]], planes[p.ch[2]]
         oth = cv2.max(q1, q2)
         lit = _cmps(own, s.alien_dn, cv2.CMP_GT)
