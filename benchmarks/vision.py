@@ -12,12 +12,15 @@ moving glare, the red-and-white tape), then times, single-threaded (``cv2.setNum
 * **replay**: the frames as a 1080p MJPEG ``.avi`` (what a cheap USB camera records), read back
   with ``cv2.VideoCapture`` alone and with tracking, to show what tracking adds to decoding.
 
+Each of track, re-acquire and paper runs ``--passes`` times, the passes interleaved, and keeps
+its fastest pass (lowest median): load on a shared machine then slows all methods alike.
+
 It also scores each method against the renderer's truth (``Renderer.led_centres_px``), so the
 speed comparison is not between a right and a wrong answer.
 
 Run from the repository root::
 
-    .venv/bin/python benchmarks/vision.py [--frames 100] [--scenario naraha] [--seed 1]
+    .venv/bin/python benchmarks/vision.py [--frames 100] [--scenario naraha] [--seed 1] [--passes 3]
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -130,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--t0", type=float, default=16.0, help="dive time of the first frame, s")
     ap.add_argument("--fps", type=float, default=15.0)
+    ap.add_argument("--passes", type=int, default=3,
+                    help="passes of each method, interleaved; each keeps its fastest (default 3)")
     ap.add_argument("--avi", type=Path,
                     default=Path(tempfile.gettempdir()) / "evls_bench_vision.avi")
     args = ap.parse_args(argv)
@@ -143,35 +149,60 @@ def main(argv: list[str] | None = None) -> int:
         LedTracker().detect(0.0, f)
         paper_search(f)
 
-    # (a) tracking, in sequence
-    tracker = LedTracker()
-    track_ms: list[float] = []
-    first_ms: list[float] = []
-    dets: list[Detections] = []
-    for t, f in zip(times, frames, strict=True):
-        t1 = time.perf_counter()
-        det = tracker.detect(t, f)
-        (track_ms if det.mode == "track" else first_ms).append(ms_since(t1))
-        dets.append(det)
-    # (b) re-acquisition on every frame
-    acq_ms: list[float] = []
-    acq_dets: list[Detections] = []
-    for t, f in zip(times, frames, strict=True):
-        tracker.reset()
-        t1 = time.perf_counter()
-        acq_dets.append(tracker.detect(t, f))
-        acq_ms.append(ms_since(t1))
-    # (c) the paper's full-frame search
-    paper_ms: list[float] = []
-    paper_full_ms: list[float] = []
-    paper_res: list[tuple[FloatArray | None, FloatArray | None]] = []
-    for f in frames:
-        t1 = time.perf_counter()
-        paper_res.append(paper_search(f))
-        paper_ms.append(ms_since(t1))
-        t1 = time.perf_counter()
-        paper_search(f, green_in_radius=False)
-        paper_full_ms.append(ms_since(t1))
+    # Each method's pass is repeated, the passes of the methods interleaved, and each method
+    # keeps its fastest pass (the lowest median): a shared machine's load then slows the
+    # methods alike, and what is compared is what each costs when not disturbed.
+    def track_pass() -> tuple[list[float], list[float], list[Detections]]:
+        """(a) tracking, in sequence: ms of the tracked frames, of the searched ones."""
+        tracker = LedTracker()
+        track_ms: list[float] = []
+        first_ms: list[float] = []
+        dets: list[Detections] = []
+        for t, f in zip(times, frames, strict=True):
+            t1 = time.perf_counter()
+            det = tracker.detect(t, f)
+            (track_ms if det.mode == "track" else first_ms).append(ms_since(t1))
+            dets.append(det)
+        return track_ms, first_ms, dets
+
+    def acquire_pass() -> tuple[list[float], list[Detections]]:
+        """(b) re-acquisition on every frame."""
+        tracker = LedTracker()
+        acq_ms: list[float] = []
+        acq_dets: list[Detections] = []
+        for t, f in zip(times, frames, strict=True):
+            tracker.reset()
+            t1 = time.perf_counter()
+            acq_dets.append(tracker.detect(t, f))
+            acq_ms.append(ms_since(t1))
+        return acq_ms, acq_dets
+
+    def paper_pass(green_in_radius: bool) -> tuple[list[float], list[tuple[FloatArray | None,
+                                                                         FloatArray | None]]]:
+        """(c) the paper's full-frame search."""
+        paper_ms: list[float] = []
+        res: list[tuple[FloatArray | None, FloatArray | None]] = []
+        for f in frames:
+            t1 = time.perf_counter()
+            res.append(paper_search(f, green_in_radius))
+            paper_ms.append(ms_since(t1))
+        return paper_ms, res
+
+    def best(old: Any, new: Any) -> Any:
+        """The pass with the lower median time (its first item)."""
+        return new if old is None or statistics.median(new[0]) < statistics.median(old[0]) \
+            else old
+
+    tracked = acquired = paper = paper_full = None
+    for _ in range(args.passes):
+        tracked = best(tracked, track_pass())
+        paper = best(paper, paper_pass(True))
+        paper_full = best(paper_full, paper_pass(False))
+        acquired = best(acquired, acquire_pass())
+    track_ms, first_ms, dets = tracked
+    acq_ms, acq_dets = acquired
+    paper_ms, paper_res = paper
+    paper_full_ms = paper_full[0]
     paper_err = [float(np.hypot(*(p - tr))) for (r, g), tru in zip(paper_res, truth, strict=True)
                  for p, tr in ((r, tru[0]), (g, tru[1])) if p is not None]
 
@@ -213,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     both, med, mx = errors(dets, truth)
     a_both, a_med, a_mx = errors(acq_dets, truth)
     print()
+    print(f"\n(each method: the fastest of {args.passes} interleaved passes)")
     print(f"{'method (1 thread, 1920×1080)':38s} {'median':>8s} {'p95':>8s}  ms/frame   "
           f"both found   error median / max px")
     print("-" * 104)

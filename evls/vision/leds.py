@@ -6,10 +6,11 @@ it"), made fast, sub-pixel and robust to what a real tank throws at it.
 **Two modes.** *Track*: each LED is measured in a small window (at most ``window_px``, sized to
 the strip) around the position predicted from its last fixes (constant velocity in image
 space), or around the fusion's prediction when an ``expect`` callback gives one. Nothing
-touches the full frame: a frame costs ~0.3 ms for both LEDs on one core. *Acquire*: only when
-both tracks are lost, the whole frame is searched once at reduced resolution (``cv2.resize``
-INTER_AREA by ``coarse_factor``, colour excess of a morphological top-hat, threshold, local
-maxima), and the candidates are refined in full-resolution windows and paired (~8 ms).
+touches the full frame: a 1080p frame costs ~0.22 ms for both LEDs on one core. *Acquire*:
+only when both tracks are lost, the whole frame is searched once at reduced resolution
+(``cv2.resize`` INTER_AREA by ``coarse_factor``, colour excess of a morphological top-hat,
+threshold, local maxima), and the candidates are refined in full-resolution windows and
+paired (~9 ms).
 
 **Colour excess.** For the red LED ``E = ΔR − max(ΔG, ΔB)``, for the green one
 ``E = ΔG − max(ΔR, ΔB)``, Δ being the pixel minus the background (the window's border,
