@@ -1,4 +1,4 @@
-"""The calibration page: an aiohttp app (static page from ``web/`` + a small JSON API).
+"""The calibration page: an aiohttp app (static page from ``evls/web/`` + a small JSON API).
 
 The operator clicks the eight markers on a frozen camera frame; every click is snapped to its
 disc and, from four markers on, refined to the sub-pixel centre (:mod:`evls.optics.marker_check`,
@@ -92,13 +92,9 @@ TOKEN_HEADER = "X-EVLS-Token"
 
 
 def web_root() -> Path:
-    """The folder of the page's static files: ``web/`` beside the package (a source checkout
-    or an editable install) or inside it (a wheel)."""
-    here = Path(__file__).resolve().parent
-    for cand in (here / "web", here.parent / "web"):
-        if (cand / "index.html").is_file():
-            return cand
-    return here.parent / "web"
+    """The folder of the page's static files: ``evls/web/``, package data (so a wheel has it
+    as a checkout does)."""
+    return Path(__file__).resolve().parent / "web"
 
 
 class CalibrationHost(Protocol):
