@@ -124,10 +124,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from evls.replay import replay
     from evls.sources.dive import DiveError
 
-    cfg = load_config(args.config)
     dive = Path(args.dive)
     if not dive.is_dir():
         raise UsageError(f"{dive}: dive folder not found")
+    # Without --config, the dive's own config.toml (its vehicle, sonar mount and water, as a
+    # simulated or converted dive carries them, or the settings a recorded run had in force).
+    config = args.config
+    if config is None and (dive / "config.toml").is_file():
+        config = str(dive / "config.toml")
+        print(f"config: {config} (the dive's own; --config FILE to use another)", flush=True)
+    cfg = load_config(config)
     csv = dive / "camera.csv"
     total = len(read_camera_csv(csv).rows) if csv.exists() else None
     try:
@@ -146,6 +152,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
           f"{s['serial_lines_bad']}")
     for note in s["problems"]:
         print(f"note: {note}")
+    fusion = s.get("fusion") or {}
+    if fusion.get("surface_from") == "vehicle depth_m":
+        print(f"note: no [water] surface_mbar, and the first depth reading was below the "
+              f"surface: the surface taken as {fusion['surface_mbar']:.2f} mbar from the "
+              f"vehicle's own depth_m (set surface_mbar to do better)")
     return 0
 
 
@@ -220,7 +231,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     print(_describe_run(summary))
     print(f"replay it with: evls replay {summary['recording']} --calib {dive / 'calib'} "
-          f"--config {dive / 'config.toml'} --out OUT")
+          f"--out OUT")
     return 0
 
 
@@ -313,7 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("replay", help="process a dive folder headless")
     s.add_argument("dive", help="dive folder")
     s.add_argument("--calib", required=True, help="calibration folder (lens.toml, markers.toml)")
-    s.add_argument("--config", help="configuration file (TOML)")
+    s.add_argument("--config", help="configuration file (TOML); default: the dive's own "
+                   "config.toml if it has one, else the defaults")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--realtime", action="store_true", help="pace the replay as recorded")
     s.add_argument("--view", action="store_true",

@@ -5,7 +5,10 @@ reproduces a live run exactly.
 
 * **Depth** from absolute pressure (INTERFACES.md §5):
   ``depth = (p − surface) · 100 / (density · g)``; ``surface_mbar = 0`` zeroes on the first
-  reading (the vehicle must then be powered at the surface).
+  reading — unless the vehicle's own ``depth_m`` in it says it is already below the surface
+  (powered up submerged, or a recording that starts mid-dive): zeroing there would put every
+  depth off by that much, so the surface is taken as ``p − depth_m · density · g / 100``, the
+  vehicle's own zero (:attr:`Fusion.surface_from` says which).
 * **Attitude**: FRD/NED from the IMU → REP-103 FLU (``roll``, ``−pitch``, ``−yaw + offset``). The
   offset between the IMU's yaw zero and the map's +x (and its slow drift) is estimated against
   the yaw that vision measures from the two LEDs: a line ``offset(t) = a + b·t`` fitted to the
@@ -76,7 +79,9 @@ class FusionSettings:
     """Tuning of the filter (SI units)."""
 
     density_kg_m3: float = 997.0
-    surface_mbar: float = 0.0  # 0: zero on the first reading
+    surface_mbar: float = 0.0  # 0: zero on the first reading (see surface_zero_max_m)
+    surface_zero_max_m: float = 0.1  # a first reading whose own depth_m is deeper than this
+    # is not at the surface: its depth_m gives the surface instead
     depth_sensor: tuple[float, float, float] = (0.0, 0.0, 0.0)
     accel_noise_m_s2: float = 0.05  # process noise of the constant-velocity model
     vision_noise_m: float = 0.003  # σ of one vision fix, horizontal
@@ -168,6 +173,9 @@ class Fusion:
         self.s = settings or FusionSettings()
         self.counters = FusionCounters()
         self._surface = self.s.surface_mbar if self.s.surface_mbar > 0 else None
+        self.surface_from = "config" if self._surface is not None else ""
+        """Where the surface pressure came from: ``config``, ``first reading`` or ``vehicle
+        depth_m`` ('' before the first reading)."""
         self._depth = _Series(1, self.s.history_s)
         # roll, pitch, IMU yaw as a FLU angle (−yaw_frd), unwrapped so it interpolates.
         self._att = _Series(3, self.s.history_s)
@@ -179,10 +187,26 @@ class Fusion:
         self._last_vision_yaw: float | None = None
 
     # ---------------------------------------------------------------- inputs
-    def add_pressure(self, t: float, p_mbar: float) -> float:
-        """A pressure reading (mbar) → the depth it means (m, positive down), stored."""
+    @property
+    def surface_mbar(self) -> float | None:
+        """The surface pressure in use, mbar (None before the first reading, if zeroing)."""
+        return self._surface
+
+    def add_pressure(self, t: float, p_mbar: float, vehicle_depth_m: float | None = None,
+                     ) -> float:
+        """A pressure reading (mbar) → the depth it means (m, positive down), stored.
+
+        ``vehicle_depth_m`` is the vehicle's own depth estimate sent with it (m), used only to
+        tell whether a first reading to zero on is at the surface.
+        """
         if self._surface is None:
-            self._surface = p_mbar
+            own = vehicle_depth_m
+            if own is not None and math.isfinite(own) and own > self.s.surface_zero_max_m:
+                self._surface = p_mbar - own * self.s.density_kg_m3 * G / 100.0
+                self.surface_from = "vehicle depth_m"
+            else:
+                self._surface = p_mbar
+                self.surface_from = "first reading"
         depth = (p_mbar - self._surface) * 100.0 / (self.s.density_kg_m3 * G)
         self._depth.add(t, (depth,))
         self.counters.depth_samples += 1

@@ -351,7 +351,7 @@ class Pipeline:
         # takes 10·(L + 2)/baud s on the wire (~6 ms at 115200), and it is stamped on arrival.
         t = line.t - 10.0 * (len(line.raw) + 2) / self.cfg.serial.baudrate
         if isinstance(s, DepthSentence):
-            self.fusion.add_pressure(t, s.p_mbar)
+            self.fusion.add_pressure(t, s.p_mbar, s.depth_m)
             self._last_depth_t = t
             self.counters.depth_lines += 1
         elif isinstance(s, AttitudeSentence):
@@ -450,6 +450,8 @@ class Pipeline:
                 "fixes_one_led": f.fixes_one,
                 "fixes_rejected": f.fixes_rejected,
                 "yaw_offset_outliers": f.offset_outliers,
+                "surface_mbar": self.fusion.surface_mbar,
+                "surface_from": self.fusion.surface_from,
                 "yaw_offset_deg": None if self.fusion.yaw_offset_at(self._latest_t) is None
                 else math.degrees(self.fusion.yaw_offset_at(self._latest_t) or 0.0),
             }

@@ -1,7 +1,8 @@
 """The recorder: every raw input of a live run, as it arrives, into a dive folder (§4).
 
 ``camera.avi`` (the camera's own JPEG bytes, unchanged) + ``camera.csv``, ``serial.log``,
-``sonar.bin``, ``dive.toml`` with the settings in force, and ``controls.log``: the operator's map
+``sonar.bin``, ``config.toml`` with the settings in force (what ``evls replay`` uses by default),
+``dive.toml`` (what recorded it, when) and ``controls.log``: the operator's map
 controls, one per line, ``<n> <t> <name> <value>`` — applied after the first ``n`` samples of
 the run in time order (the order the replay merges them in; ``t`` is the stamp of the n-th, for
 people), so that ``evls replay`` applies them at the same place. :meth:`Recorder.flush` is called at
@@ -42,7 +43,8 @@ class Recorder:
 
     Args:
         folder: the dive folder (created if needed).
-        cfg: the settings in force (written to ``dive.toml``).
+        cfg: the settings in force (written to ``config.toml``; ``dive.toml`` says what
+            recorded it and when).
         fps: the camera's nominal frame rate (AVI header only; true times are in camera.csv).
     """
 
@@ -50,9 +52,13 @@ class Recorder:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.fps = fps
+        started = dt.datetime.now().isoformat(" ", "seconds")
         (self.folder / "dive.toml").write_text(
-            f'# Recorded by evls run {__version__} on {dt.datetime.now().isoformat(" ", "seconds")}'
-            "\n# The settings in force:\n" + config_to_toml(cfg))
+            f'producer = "evls run {__version__}"\nstarted = "{started}"\n'
+            "# The settings in force are in config.toml, which evls replay uses by default.\n")
+        (self.folder / "config.toml").write_text(
+            f"# The settings in force in the run recorded here ({started}).\n"
+            + config_to_toml(cfg))
         self._video: MjpegAviWriter | None = None
         self._csv: TextIO = open(self.folder / "camera.csv", "w")  # noqa: SIM115 — see close()
         self._csv.write("frame,t\n")

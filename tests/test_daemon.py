@@ -19,7 +19,7 @@ from test_viewer import WireClient, cloud_state, gui_uuid
 from viser import _messages as vm
 
 from evls.app import QUIET_S, Daemon, RunState
-from evls.config import Config
+from evls.config import Config, load_config
 from evls.demo import demo_config, run_demo
 from evls.replay import replay
 from evls.sim.emulate import DiveEmulator, Endpoints
@@ -120,9 +120,11 @@ async def test_daemon_against_emulators(dive: Path, tmp_path: Path) -> None:
     left = [t for t in threading.enumerate() if t.ident not in threads_before and t.is_alive()]
     assert not left, left
 
-    # The recording replays to the same poses and the same cloud, bit for bit.
+    # The recording replays to the same poses and the same cloud, bit for bit, with the
+    # settings it recorded (its config.toml, what `evls replay` of it uses by default).
+    assert load_config(str(rec / "config.toml")) == cfg
     out = tmp_path / "replayed"
-    replay(rec, dive / "calib", cfg, out)
+    replay(rec, dive / "calib", load_config(str(rec / "config.toml")), out)
     assert (out / "poses.csv").read_bytes() == (rec / "poses.csv").read_bytes()
     assert (out / "cloud.ply").read_bytes() == (rec / "cloud.ply").read_bytes()
 

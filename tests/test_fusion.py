@@ -1,4 +1,5 @@
-"""Fusion: the IMU's yaw offset is learnt only from attitude measured at the frame's time."""
+"""Fusion: the IMU's yaw offset is learnt only from attitude measured at the frame's time; the
+surface pressure is zeroed on the vehicle's own zero when the first reading is below it."""
 
 from __future__ import annotations
 
@@ -63,3 +64,37 @@ def test_a_serial_silence_during_a_turn_does_not_bend_the_yaw_offset() -> None:
           f"mid-turn, ≤ {calm:.3f}° without (3.1° when it learnt across the silence)")
     assert worst < 0.5
     assert calm < 0.5
+
+
+def _fusion(surface_mbar: float = 0.0) -> Fusion:
+    cam = RefractiveCamera(LENS, look_down_rotation(), np.array([0.0, 0.0, 3.0]))
+    return Fusion(RefractiveLocalizer(cam, Config()),
+                  FusionSettings(density_kg_m3=1000.0, surface_mbar=surface_mbar))
+
+
+def _mbar(depth_m: float, surface: float = 1013.0) -> float:
+    return surface + depth_m * 1000.0 * 9.80665 / 100.0
+
+
+def test_zeroing_on_a_first_reading_below_the_surface_uses_the_vehicles_own_zero() -> None:
+    # Powered up (or the recording starting) 0.46 m down; the vehicle zeroed itself at the
+    # surface, 0.5 mbar off the true 1013 mbar (5 mm).
+    f = _fusion()
+    own_zero = 1013.5
+    for k in range(10):
+        p = _mbar(0.46)
+        f.add_pressure(0.05 * k, p, (p - own_zero) * 100.0 / (1000.0 * 9.80665))
+    assert f.surface_from == "vehicle depth_m"
+    assert f.surface_mbar is not None and abs(f.surface_mbar - own_zero) < 1e-9
+    depth = f.depth_at(0.3)
+    assert depth is not None and abs(depth - 0.46) < 0.01  # zeroing there: 0.46 m off
+
+
+def test_zeroing_at_the_surface_and_a_configured_surface_ignore_depth_m() -> None:
+    f = _fusion()
+    f.add_pressure(0.0, _mbar(0.03), 0.03)  # at the surface (within 0.1 m): zero here
+    assert f.surface_from == "first reading" and f.surface_mbar == _mbar(0.03)
+    g = _fusion(surface_mbar=1013.0)
+    g.add_pressure(0.0, _mbar(2.0), 0.5)  # a configured surface wins over any depth_m
+    assert g.surface_from == "config" and g.surface_mbar == 1013.0
+    assert abs(g.add_pressure(0.1, _mbar(2.0), 0.5) - 2.0) < 1e-9

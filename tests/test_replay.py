@@ -47,6 +47,18 @@ def test_replay_twice_gives_identical_output(occluded: Path, tmp_path: Path) -> 
     assert a == b
 
 
+def test_replay_without_config_uses_the_dives_own(occluded: Path, tmp_path: Path) -> None:
+    _replay(occluded, tmp_path / "given")
+    r = _run("replay", str(occluded), "--calib", str(occluded / "calib"), "--out",
+             str(tmp_path / "own"))
+    assert r.returncode == 0, r.stderr
+    assert f"config: {occluded / 'config.toml'}" in r.stdout
+    assert (tmp_path / "own" / "poses.csv").read_bytes() == \
+        (tmp_path / "given" / "poses.csv").read_bytes()
+    s = json.loads((tmp_path / "own" / "summary.json").read_text())
+    assert s["fusion"]["surface_from"] == "config"  # the dive's [water] surface_mbar
+
+
 def test_a_lost_led_gives_predicted_not_a_wrong_yaw(occluded: Path, tmp_path: Path) -> None:
     _replay(occluded, tmp_path / "out")
     poses = read_poses_csv(tmp_path / "out" / "poses.csv")
