@@ -343,6 +343,8 @@ class Daemon:
                 return
             logger.info("new calibration in use (version %d, RMS %.3f px)",
                         p.calibration_version, fit.rms_px)
+            self.loop.call_soon_threadsafe(self.recorder.markers, self._fed, self._last_t_fed,
+                                           list(arg))
             return
         if what == "checkpoint":
             self._checkpoint()
@@ -487,7 +489,7 @@ class Daemon:
         folder = new_dive_folder(Path(cfg.record.dir))
         self.state.folder = folder
         self.state.started = time.monotonic()
-        self.recorder = RecorderThread(Recorder(folder, cfg, cfg.camera.fps))
+        self.recorder = RecorderThread(Recorder(folder, cfg, cfg.camera.fps, self.calib))
         self.poses = PosesWriter(folder / "poses.csv")
         self.pipeline = Pipeline(cfg, self.calib)
         self.state.pipeline = self.pipeline

@@ -230,8 +230,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except WebError as exc:
         raise UsageError(str(exc)) from None
     print(_describe_run(summary))
-    print(f"replay it with: evls replay {summary['recording']} --calib {dive / 'calib'} "
-          f"--out OUT")
+    rec = Path(summary["recording"])
+    print(f"replay it with: evls replay {rec} --calib {rec / 'calib'} --out OUT")
     return 0
 
 

@@ -2,12 +2,16 @@
 
 ``camera.avi`` (the camera's own JPEG bytes, unchanged) + ``camera.csv``, ``serial.log``,
 ``sonar.bin``, ``config.toml`` with the settings in force (what ``evls replay`` uses by default),
-``dive.toml`` (what recorded it, when) and ``controls.log``: the operator's map
-controls, one per line, ``<n> <t> <name> <value>`` — applied after the first ``n`` samples of
-the run in time order (the order the replay merges them in; ``t`` is the stamp of the n-th, for
-people), so that ``evls replay`` applies them at the same place. :meth:`Recorder.flush` is called at
-least once a second by the daemon, so a crash loses at most the last second; every file stays
-readable up to its last flush (the AVI header is rewritten at each flush).
+``dive.toml`` (what recorded it, when), ``calib/`` (the calibration the run started with: lens
+and markers, clicked or not) and ``controls.log``: the operator's map controls, one per line,
+``<n> <t> <name> <value>`` — applied after the first ``n`` samples of the run in time order (the
+order the replay merges them in; ``t`` is the stamp of the n-th, for people), so that ``evls
+replay`` applies them at the same place. A calibration saved on the page mid-run is a control
+too: ``markers <k>``, its markers in ``calib/markers-<k>.toml``. So ``evls replay REC --calib
+REC/calib --out OUT`` gives what the run gave, calibration changes and all.
+:meth:`Recorder.flush` is called at least once a second by the daemon, so a crash loses at most
+the last second; every file stays readable up to its last flush (the AVI header is rewritten at
+each flush).
 """
 
 from __future__ import annotations
@@ -20,8 +24,10 @@ from pathlib import Path
 from typing import Any, BinaryIO, TextIO
 
 from evls import __version__
+from evls.calibration import Calibration
 from evls.config import Config, config_to_toml
 from evls.divefiles import format_serial_record, format_sonar_record
+from evls.optics.markers import MarkerSpec, save_markers
 from evls.samples import Chunk, Frame, Line
 from evls.video import MjpegAviWriter, encode_jpeg
 
@@ -46,9 +52,11 @@ class Recorder:
         cfg: the settings in force (written to ``config.toml``; ``dive.toml`` says what
             recorded it and when).
         fps: the camera's nominal frame rate (AVI header only; true times are in camera.csv).
+        calib: the calibration the run starts with (written to ``calib/``).
     """
 
-    def __init__(self, folder: Path, cfg: Config, fps: float) -> None:
+    def __init__(self, folder: Path, cfg: Config, fps: float,
+                 calib: Calibration | None = None) -> None:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.fps = fps
@@ -59,6 +67,13 @@ class Recorder:
         (self.folder / "config.toml").write_text(
             f"# The settings in force in the run recorded here ({started}).\n"
             + config_to_toml(cfg))
+        self._calib_dir = self.folder / "calib"
+        self._calib_changes = 0
+        if calib is not None:
+            self._calib_dir.mkdir(exist_ok=True)
+            calib.lens.save(self._calib_dir / "lens.toml")
+            save_markers(self._calib_dir / "markers.toml", calib.markers,
+                         f"# The markers the run recorded here started with ({started}).\n")
         self._video: MjpegAviWriter | None = None
         self._csv: TextIO = open(self.folder / "camera.csv", "w")  # noqa: SIM115 — see close()
         self._csv.write("frame,t\n")
@@ -90,6 +105,16 @@ class Recorder:
         """Record one map control, applied after the first ``n`` samples (the n-th stamped
         ``t``)."""
         self._controls.write(f"{n} {t:.6f} {name} {value!r}\n")
+
+    def markers(self, n: int, t: float, markers: list[MarkerSpec]) -> None:
+        """Record a calibration the operator saved, in use after the first ``n`` samples: its
+        markers as ``calib/markers-<k>.toml`` and the control ``markers <k>``."""
+        self._calib_changes += 1
+        k = self._calib_changes
+        self._calib_dir.mkdir(exist_ok=True)
+        save_markers(self._calib_dir / f"markers-{k}.toml", markers,
+                     f"# Saved on the calibration page mid-run, in use from sample {n} on.\n")
+        self.control(n, t, "markers", float(k))
 
     def flush(self) -> None:
         """Everything received so far reaches the OS (called ≥ 1 Hz)."""
@@ -151,6 +176,10 @@ class RecorderThread:
     def control(self, n: int, t: float, name: str, value: float) -> None:
         """Queue one map control (see :meth:`Recorder.control`)."""
         self._q.put(("control", (n, t, name, value)))
+
+    def markers(self, n: int, t: float, markers: list[MarkerSpec]) -> None:
+        """Queue a saved calibration (see :meth:`Recorder.markers`)."""
+        self._q.put(("markers", (n, t, markers)))
 
     def flush(self) -> None:
         """Queue a flush of everything queued before it."""

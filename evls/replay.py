@@ -3,8 +3,9 @@
 Writes ``poses.csv`` (one row per frame) and ``summary.json`` (INTERFACES.md §7) into the output
 folder. The dive's inputs are taken from the folder whatever the config's sources say; the rest of
 the config (vehicle, water, pose method) applies. A recorded live run's ``controls.log`` (the
-operator's map controls) is applied where the live run applied it, so the cloud comes out the
-same too.
+operator's map controls, and calibrations saved on the page mid-run: ``markers <k>``, the
+markers in the dive's ``calib/markers-<k>.toml``) is applied where the live run applied it, so
+the poses and the cloud come out the same too.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from evls.calibration import load_calibration
 from evls.config import Config
 from evls.divefiles import read_controls_log
 from evls.fusion import Pose
+from evls.optics.markers import load_markers
 from evls.outputs import PosesWriter, write_json_atomic
 from evls.pipeline import Pipeline
 from evls.samples import Frame
@@ -56,7 +58,10 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
             as :mod:`evls.replay_view` does); on this thread.
         on_pose: Called with every pose row as it is written; on this thread.
     """
-    calib = load_calibration(calib_dir)
+    controls = read_controls_log(dive / "controls.log")
+    # A run that started uncalibrated and was calibrated on the page replays as it ran.
+    calibrated_later = any(name == "markers" for _, _, name, _ in controls.rows)
+    calib = load_calibration(calib_dir, require_pixels=not calibrated_later)
     reader = DiveReader(dive)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -64,7 +69,18 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
     if on_pipeline is not None:
         on_pipeline(pipeline)
     writer = PosesWriter(out / "poses.csv")
-    controls = read_controls_log(dive / "controls.log")
+
+    def control(name: str, value: float) -> None:
+        """One recorded control, applied; one that cannot be is noted, and the replay goes on."""
+        try:
+            if name == "markers":
+                path = dive / "calib" / f"markers-{int(value)}.toml"
+                pipeline.set_markers(load_markers(path))
+            else:
+                pipeline.control(name, value)
+        except (OSError, ValueError) as exc:  # a bad markers file or fit, an unknown control
+            reader.problems.add("controls.log", 1, f"{name} {value:g} not applied: {exc}")
+
     if controls.problem:
         reader.problems.add("controls.log", controls.bad, controls.problem)
     pending = sorted(controls.rows, key=lambda c: c[0])  # stable: file order among equals
@@ -74,7 +90,7 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
         for n, sample in enumerate(reader.samples()):
             while pending and pending[0][0] <= n:  # applied after the first n samples
                 _, _, name, value = pending.pop(0)
-                pipeline.control(name, value)
+                control(name, value)
             if realtime:
                 if t_data0 is None:
                     t_data0 = sample.t
@@ -88,7 +104,7 @@ def replay(dive: Path, calib_dir: Path, cfg: Config, out: Path, realtime: bool =
             if progress is not None and isinstance(sample, Frame):
                 progress(1)
         for _, _, name, value in pending:
-            pipeline.control(name, value)
+            control(name, value)
         for pose in pipeline.finish():
             writer.write(pose)
             if on_pose is not None:

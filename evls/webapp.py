@@ -69,6 +69,7 @@ from evls.optics.markers import (
     DEFAULT_SIDE_M,
     MARKER_NAMES,
     MarkerSpec,
+    load_markers,
     save_markers_atomic,
 )
 from evls.samples import Frame
@@ -629,7 +630,9 @@ async def _save(request: web.Request) -> web.StreamResponse:
             raise ApiError(409, "not saved: the check found problems: "
                            + "; ".join(chk.messages()), check=result, can_force=True)
         path, backup = await page.run(page.write, chk)
-        page.host.apply_markers(list(chk.markers))
+        # What was written (pixels to 1e-4 px), not what was checked: the run then uses what
+        # a restart, a replay of its recording and the next run will.
+        page.host.apply_markers(await page.run(load_markers, path))
     logger.info("calibration page: saved %s (backup %s), RMS %.3f px", path, backup,
                 chk.fit.rms_px if chk.fit is not None else float("nan"))
     return web.json_response({"saved": str(path), "backup": None if backup is None

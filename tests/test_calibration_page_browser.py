@@ -16,9 +16,10 @@ import pytest
 from conftest import DiveHost, feed, offset_click, truth_markers, uncalibrated
 
 from evls.app import Daemon, RunState
-from evls.config import Config, TankConfig, WebConfig
+from evls.config import Config, TankConfig, WebConfig, load_config
 from evls.demo import demo_config
 from evls.optics.markers import load_markers
+from evls.replay import replay
 from evls.sim.emulate import DiveEmulator, Endpoints
 from evls.webapp import CalibrationPage, WebServer, make_app
 
@@ -147,6 +148,17 @@ async def test_operator_calibrates_a_running_daemon(calib_dive: Path, tmp_path: 
     # ... with the camera where the simulator hung it (the saved pixels are right).
     cam = json.loads((calib_dive / "truth" / "camera.json").read_text())
     assert np.linalg.norm(np.subtract(camera.center, cam["center"])) < 0.005
+
+    # The recording holds the calibration it started with (unclicked) and the one saved
+    # mid-run, applied where the run applied it: it replays to the same poses, bit for bit.
+    assert load_markers(rec / "calib" / "markers-1.toml") == saved
+    assert any(m.pixel is None for m in load_markers(rec / "calib" / "markers.toml"))
+    assert (rec / "controls.log").read_text().split()[2:] == ["markers", "1.0"]
+    replayed = replay(rec, rec / "calib", load_config(str(rec / "config.toml")),
+                      tmp_path / "replayed")
+    assert replayed.summary["problems"] == []
+    assert (tmp_path / "replayed" / "poses.csv").read_bytes() == \
+        (rec / "poses.csv").read_bytes()
 
 
 async def _serve(dive: Path, calib: Path, web: WebConfig) -> tuple[DiveHost, WebServer]:

@@ -157,3 +157,20 @@ def test_a_damaged_dive_replays_what_is_readable_and_reports_the_rest(
     # Frame 10 is missing, and its neighbours kept their own times.
     times = dict(read_camera_csv(small_dive / "camera.csv").rows)
     assert [p.t for p in poses[9:11]] == pytest.approx([times[9], times[11]], abs=1e-6)
+
+
+def test_a_control_that_cannot_be_applied_is_noted_and_the_replay_goes_on(
+        small_dive: Path, tmp_path: Path) -> None:
+    dive = tmp_path / "dive"
+    shutil.copytree(small_dive, dive)
+    # A recorded calibration change whose markers file is gone, and a control nobody knows.
+    (dive / "controls.log").write_text("50 1.0 markers 3.0\n60 1.1 warp_map 1.0\n")
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "evls", "replay", str(dive), "--calib",
+                        str(dive / "calib"), "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    notes = json.loads((out / "summary.json").read_text())["problems"]
+    assert any("markers 3 not applied" in n and "markers-3.toml" in n for n in notes), notes
+    assert any("warp_map 1 not applied" in n and "unknown control" in n for n in notes), notes
+    poses = read_poses_csv(out / "poses.csv")
+    assert sum(p.status == "ok" for p in poses) > 0.8 * len(poses)  # the calibration held
