@@ -189,6 +189,12 @@ class Pipeline:
         # its best single centre there.
         self._use(refined, fit, averager.best())
 
+    @property
+    def starting_up(self) -> bool:
+        """Whether the start-up work is still to come: the camera's calibration from the
+        first frames, or the static background (collected over the first ~10 s)."""
+        return self.fusion is None or self._background is not None
+
     def _finish_background(self) -> None:
         """Give the tracker the static scene collected."""
         if self._background is None:
