@@ -2,4 +2,5 @@
 
 from evls.cli import main
 
-raise SystemExit(main())
+if __name__ == "__main__":  # not when a spawned child (evls.decode_ahead) imports it
+    raise SystemExit(main())

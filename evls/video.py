@@ -92,6 +92,13 @@ class VideoReader:
         ok, image = self.cap.read()
         return (image if ok else None), None
 
+    def skip(self) -> bool:
+        """Pass over the next frame (an MJPEG packet is not even decoded); False at the end."""
+        if self._raw and self._first is not None:
+            self._first = None
+            return True
+        return bool(self.cap.grab())
+
     def release(self) -> None:
         """Close the source."""
         self.cap.release()

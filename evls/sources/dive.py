@@ -8,70 +8,18 @@ never fatal (:class:`DiveProblems`), so a dive cut short by a crash replays what
 from __future__ import annotations
 
 import heapq
-import queue
-import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
 
 import cv2
 
+from evls.decode_ahead import DecoderError, decoded_frames
 from evls.divefiles import find_video, read_camera_csv, read_serial_log, read_sonar_bin
 from evls.samples import Chunk, Frame, Line, Sample
-from evls.video import VideoReader
 
 FRAMES_AHEAD = 4
-"""Frames a replay decodes ahead of the pipeline (6 MB each at 1080p)."""
-
-T = TypeVar("T")
-
-
-def _ahead(items: Iterator[T], depth: int) -> Iterator[T]:
-    """``items``, produced on a thread of their own up to ``depth`` ahead of the consumer.
-
-    An exception in ``items`` is raised here, at the point it happened; closing this generator
-    (or leaving it early) stops the thread and closes ``items`` there.
-    """
-    q: queue.Queue[tuple[bool, Any]] = queue.Queue(depth)
-    stop = threading.Event()
-    end = object()
-
-    def put(item: tuple[bool, Any]) -> bool:
-        while not stop.is_set():
-            try:
-                q.put(item, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def run() -> None:
-        try:
-            for it in items:
-                if not put((True, it)):
-                    return
-            put((True, end))
-        except BaseException as exc:  # handed to the consumer, raised there
-            put((False, exc))
-        finally:
-            close = getattr(items, "close", None)
-            if close is not None:
-                close()
-
-    thread = threading.Thread(target=run, name="evls-frames-ahead", daemon=True)
-    thread.start()
-    try:
-        while True:
-            ok, it = q.get()
-            if not ok:
-                raise it
-            if it is end:
-                return
-            yield it
-    finally:
-        stop.set()
-        thread.join()
+"""Frames each decoding process of a replay keeps ready (6 MB each at 1080p)."""
 
 
 class DiveError(ValueError):
@@ -120,19 +68,10 @@ class DiveReader:
         """Frames in order, each timed by its ``camera.csv`` row (a frame without a readable row
         is skipped); stops at whichever of the two ends first.
 
-        The frames are read and decoded on a thread of their own, up to :data:`FRAMES_AHEAD`
-        ahead: decoding (most of a replay's time) releases the GIL, so the next frames decode
-        on the second core while the pipeline works on this one. What could not be read is
-        noted here, in frame order, so the notes come out the same every time.
+        A video is decoded ahead in processes of their own (:mod:`evls.decode_ahead`):
+        decoding is most of a replay's work, and there it runs beside the pipeline instead
+        of before it.
         """
-        for item in _ahead(self._decoded(), FRAMES_AHEAD):
-            if isinstance(item, Frame):
-                yield item
-            else:
-                self.problems.add(*item)
-
-    def _decoded(self) -> Iterator[Frame | tuple[str, int, str]]:
-        """The frames, and ``(file, count, why)`` for what could not be read, in order."""
         times = self.frame_times
         if self.video is None or not times:
             return
@@ -145,32 +84,33 @@ class DiveReader:
                     continue
                 img = cv2.imread(str(path), cv2.IMREAD_COLOR)
                 if img is None:
-                    yield (self.video.name, 1, f"unreadable frame {path.name}")
+                    self.problems.add(self.video.name, 1, f"unreadable frame {path.name}")
                     continue
                 yield Frame(t, k, img)
             return
-        cap = VideoReader(str(self.video))
-        if not cap.isOpened():
-            yield (self.video.name, 1, "OpenCV cannot open the video")
-            return
+        decoded = decoded_frames(str(self.video), FRAMES_AHEAD)
+        n = 0  # frames the video has given
         try:
-            for k in range(last + 1):
-                img, jpeg = cap.read()
-                if img is None and jpeg is None:
-                    missing = sum(1 for n in times if n >= k)
-                    yield (self.video.name, missing,
-                                      f"video ends after {k} frames, camera.csv times "
-                                      f"{missing} more")
+            for img, jpeg in decoded:
+                k, n = n, n + 1
+                if k > last:
                     return
                 t = times.get(k)
                 if t is None:
                     continue  # its camera.csv row was unreadable (counted there)
                 if img is None:
-                    yield (self.video.name, 1, f"frame {k} does not decode")
+                    self.problems.add(self.video.name, 1, f"frame {k} does not decode")
                     continue
                 yield Frame(t, k, img, jpeg)
+        except DecoderError as exc:
+            self.problems.add(self.video.name, 1, str(exc))
+            return
         finally:
-            cap.release()
+            decoded.close()
+        if n <= last:
+            missing = sum(1 for k in times if k >= n)
+            self.problems.add(self.video.name, missing, f"video ends after {n} frames, "
+                              f"camera.csv times {missing} more")
 
     def lines(self) -> Iterator[Line]:
         """Serial lines in recorded order."""

@@ -1,0 +1,72 @@
+"""Frames decoded ahead in child processes (evls.decode_ahead) are the frames VideoReader reads,
+bit for bit and in order, whatever the number of children; a packet that does not decode
+comes through as such; leaving early or a missing file leaves no process behind."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evls.decode_ahead import DecoderError, decoded_frames
+from evls.video import MjpegAviWriter, VideoReader, encode_jpeg
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _video(path: Path, n: int = 23, bad: int | None = None) -> Path:
+    """An MJPEG AVI of ``n`` noisy 320×240 frames (frame ``bad``: bytes that are no JPEG)."""
+    rng = np.random.default_rng(1)
+    w = MjpegAviWriter(path, 15.0, (320, 240))
+    for k in range(n):
+        img = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+        w.write(b"\xff\xd8 not a jpeg \xff\xd9" if k == bad else encode_jpeg(img))
+    w.close()
+    return path
+
+
+def _read_all(path: Path) -> list[tuple[np.ndarray | None, bytes | None]]:
+    cap = VideoReader(str(path))
+    out = []
+    while True:
+        img, jpeg = cap.read()
+        if img is None and jpeg is None:
+            break
+        out.append((img, jpeg))
+    cap.release()
+    return out
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_the_same_frames_in_the_same_order(tmp_path: Path, workers: int) -> None:
+    video = _video(tmp_path / "v.avi", bad=7)
+    want = _read_all(video)
+    got = list(decoded_frames(str(video), depth=2, workers=workers))
+    assert len(got) == len(want) == 23
+    for k, ((gi, gj), (wi, wj)) in enumerate(zip(got, want, strict=True)):
+        assert gj == wj, k
+        if k == 7:
+            assert gi is None and wi is None  # the packet that does not decode
+        else:
+            assert gi is not None and wi is not None and np.array_equal(gi, wi), k
+
+
+def test_leaving_early_stops_the_children(tmp_path: Path) -> None:
+    video = _video(tmp_path / "v.avi", n=40)
+    want = _read_all(video)
+    frames = decoded_frames(str(video), depth=2, workers=2)
+    try:
+        first = [next(frames) for _ in range(3)]
+        assert all(g[1] == w[1] for g, w in zip(first, want, strict=False))
+        assert len(mp.active_children()) == 2  # both still decoding ahead
+    finally:
+        frames.close()
+    assert mp.active_children() == []
+
+
+def test_a_missing_video_is_a_decoder_error(tmp_path: Path) -> None:
+    with pytest.raises(DecoderError, match="cannot open"):
+        list(decoded_frames(str(tmp_path / "none.avi")))
+    assert mp.active_children() == []
