@@ -27,6 +27,11 @@ def _video(path: Path, n: int = 23, bad: int | None = None) -> Path:
     return path
 
 
+def _decoders() -> list[str]:
+    """Our decoding children still running."""
+    return [c.name for c in mp.active_children() if c.name.startswith("evls-decoder")]
+
+
 def _read_all(path: Path) -> list[tuple[np.ndarray | None, bytes | None]]:
     cap = VideoReader(str(path))
     out = []
@@ -60,13 +65,13 @@ def test_leaving_early_stops_the_children(tmp_path: Path) -> None:
     try:
         first = [next(frames) for _ in range(3)]
         assert all(g[1] == w[1] for g, w in zip(first, want, strict=False))
-        assert len(mp.active_children()) == 2  # both still decoding ahead
+        assert len(_decoders()) == 2  # both still decoding ahead
     finally:
         frames.close()
-    assert mp.active_children() == []
+    assert _decoders() == []
 
 
 def test_a_missing_video_is_a_decoder_error(tmp_path: Path) -> None:
     with pytest.raises(DecoderError, match="cannot open"):
         list(decoded_frames(str(tmp_path / "none.avi")))
-    assert mp.active_children() == []
+    assert _decoders() == []
