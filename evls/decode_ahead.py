@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import multiprocessing.connection
+import os
 import time
 from collections.abc import Iterator
 from multiprocessing import shared_memory
@@ -90,6 +91,30 @@ def _frame_bytes(path: str) -> int:
     return max(w, 0) * max(h, 0) * 3
 
 
+def _shm_free() -> int:
+    """Bytes free for shared memory (``/dev/shm``); unlimited where it is not a folder."""
+    try:
+        st = os.statvfs("/dev/shm")
+    except OSError:
+        return 1 << 62
+    return st.f_bavail * st.f_frsize
+
+
+def _in_process(path: str) -> Iterator[tuple[Image | None, bytes | None]]:
+    """The same frames, read and decoded in this process."""
+    cap = VideoReader(path)
+    try:
+        if not cap.isOpened():
+            raise DecoderError("OpenCV cannot open the video")
+        while True:
+            img, jpeg = cap.read()
+            if img is None and jpeg is None:
+                return
+            yield img, jpeg
+    finally:
+        cap.release()
+
+
 def decoded_frames(path: str, depth: int = 4, workers: int = 2,
                    ) -> Iterator[tuple[Image | None, bytes | None]]:
     """What :meth:`VideoReader.read` gives, frame by frame, decoded ahead in child processes.
@@ -103,7 +128,12 @@ def decoded_frames(path: str, depth: int = 4, workers: int = 2,
     Raises:
         DecoderError: OpenCV cannot open the video, or a decoding process died.
     """
-    slot_bytes = max(_frame_bytes(path), 1)
+    slot_bytes = _frame_bytes(path)
+    if not slot_bytes or _shm_free() < 2 * workers * depth * slot_bytes:
+        # The header does not say the size, or /dev/shm is too small (a container's 64 MB):
+        # a child writing past what it can hold would die of SIGBUS. Decode here instead.
+        yield from _in_process(path)
+        return
     ctx = mp.get_context("spawn")
     shms: list[shared_memory.SharedMemory] = []
     conns: list[multiprocessing.connection.Connection] = []

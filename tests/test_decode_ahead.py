@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from evls import decode_ahead
 from evls.decode_ahead import DecoderError, decoded_frames
 from evls.video import MjpegAviWriter, VideoReader, encode_jpeg
 
@@ -69,6 +70,20 @@ def test_leaving_early_stops_the_children(tmp_path: Path) -> None:
     finally:
         frames.close()
     assert _decoders() == []
+
+
+def test_too_little_shared_memory_decodes_in_process(tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    video = _video(tmp_path / "v.avi", bad=3)
+    monkeypatch.setattr(decode_ahead, "_shm_free", lambda: 10_000)  # a tiny /dev/shm
+    frames = decoded_frames(str(video), depth=2, workers=2)
+    first = next(frames)
+    assert _decoders() == []  # no child started
+    got = [first, *frames]
+    want = _read_all(video)
+    assert [j for _, j in got] == [j for _, j in want]
+    assert all((g is None and w is None) or np.array_equal(g, w)
+               for (g, _), (w, _) in zip(got, want, strict=True))
 
 
 def test_a_missing_video_is_a_decoder_error(tmp_path: Path) -> None:
