@@ -16,6 +16,7 @@ import contextlib
 import multiprocessing as mp
 import multiprocessing.connection
 import os
+import signal
 import time
 from collections.abc import Iterator
 from multiprocessing import shared_memory
@@ -39,6 +40,8 @@ def _serve(path: str, shm_name: str, slot_bytes: int, depth: int, part: int, par
     """A child: decode frames ``part``, ``part + parts``, … of ``path`` into its slots,
     announcing each; a slot is reused only after the parent has said it took the frame out
     ("free"); "stop" ends it."""
+    # Ctrl-C reaches the whole process group: the parent handles it (and stops us).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     cv2.setNumThreads(1)
     shm = shared_memory.SharedMemory(name=shm_name)
     cap = VideoReader(path)
