@@ -109,11 +109,7 @@ def _in_process(path: str) -> Iterator[tuple[Image | None, bytes | None]]:
     try:
         if not cap.isOpened():
             raise DecoderError("OpenCV cannot open the video")
-        while True:
-            img, jpeg = cap.read()
-            if img is None and jpeg is None:
-                return
-            yield img, jpeg
+        yield from cap.frames()
     finally:
         cap.release()
 

@@ -15,6 +15,7 @@ the file is valid up to the last flush.
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -91,6 +92,14 @@ class VideoReader:
             return decode_jpeg(data), data
         ok, image = self.cap.read()
         return (image if ok else None), None
+
+    def frames(self) -> Iterator[tuple[Image | None, bytes | None]]:
+        """:meth:`read` until the end (the ``(None, None)`` that ends it is not yielded)."""
+        while True:
+            image, jpeg = self.read()
+            if image is None and jpeg is None:
+                return
+            yield image, jpeg
 
     def skip(self) -> bool:
         """Pass over the next frame (an MJPEG packet is not even decoded); False at the end."""

@@ -35,14 +35,10 @@ def _decoders() -> list[str]:
 
 def _read_all(path: Path) -> list[tuple[np.ndarray | None, bytes | None]]:
     cap = VideoReader(str(path))
-    out = []
-    while True:
-        img, jpeg = cap.read()
-        if img is None and jpeg is None:
-            break
-        out.append((img, jpeg))
-    cap.release()
-    return out
+    try:
+        return list(cap.frames())
+    finally:
+        cap.release()
 
 
 @pytest.mark.parametrize("workers", [1, 2, 3])

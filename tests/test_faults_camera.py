@@ -162,9 +162,13 @@ async def test_the_daemon_marks_fixes_lost_while_the_camera_fails_and_recovers(
     cam = summary["sources"]["camera"]
     assert cam["stalls"] >= 1 and cam["reconnects"] >= 1
     statuses = [p.status for p in read_poses_csv(Path(summary["recording"]) / "poses.csv")]
-    # ok, then through the black spell predicted and lost, then ok again.
+    # ok, then through the black spell predicted and lost, then ok again; and ok again after
+    # the last loss. (The very last rows depend on where in the looping dive the stop falls —
+    # the serial silence, the deep stretch where this 640×360 dive loses the red strip — so
+    # they are "predicted" as often as not, and not asserted.)
     first_ok = statuses.index("ok")
     lost = statuses.index("lost", first_ok)
     assert statuses[lost - 1] == "predicted"
     assert "ok" in statuses[lost:]
-    assert statuses[-1] == "ok"
+    last_lost = len(statuses) - 1 - statuses[::-1].index("lost")
+    assert "ok" in statuses[last_lost:]

@@ -214,11 +214,7 @@ class FileCamera(ThreadedSource[Frame]):
             cap.release()
             raise SourceError(f"{self.video}: OpenCV cannot open the video")
         try:
-            while True:
-                image, jpeg = cap.read()
-                if image is None and jpeg is None:
-                    return
-                yield image, jpeg
+            yield from cap.frames()
         finally:
             cap.release()
 
