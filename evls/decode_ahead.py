@@ -83,15 +83,18 @@ def _serve(path: str, shm_name: str, slot_bytes: int, depth: int, part: int, par
         shm.close()
 
 
-def _frame_bytes(path: str) -> int:
-    """Bytes of one BGR frame of the video, from its header (0 if it does not say)."""
+def _probe(path: str) -> tuple[int, bool]:
+    """From the video's header: bytes of one BGR frame (0 if it does not say), and whether it
+    is MJPEG (only then can a child pass over a frame without decoding it)."""
     cap = cv2.VideoCapture(path, cv2.CAP_FFMPEG)
     try:
         w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        fourcc = int(cap.get(cv2.CAP_PROP_FOURCC))
     finally:
         cap.release()
-    return max(w, 0) * max(h, 0) * 3
+    codec = bytes((fourcc >> (8 * i)) & 0xFF for i in range(4)).upper()
+    return max(w, 0) * max(h, 0) * 3, codec in (b"MJPG", b"AVRN", b"LJPG", b"JPGL")
 
 
 def _shm_free() -> int:
@@ -119,7 +122,7 @@ def decoded_frames(path: str, depth: int = 4, workers: int = 2,
     """What :meth:`VideoReader.read` gives, frame by frame, decoded ahead in child processes.
 
     Frame ``k`` is decoded by child ``k mod workers`` (each reads past the others' packets
-    undecoded), ``depth`` frames ahead each: copying a frame through shared memory costs ~1 ms
+    undecoded; a video that is not MJPEG has one child), ``depth`` frames ahead each: copying a frame through shared memory costs ~1 ms
     a side, so one child would fall behind its ~5 ms of decoding; two keep up with a replay
     on two cores. Yields ``(image, jpeg)`` per frame, ``(None, jpeg)`` for a packet that does
     not decode, and ends where the video ends (``VideoReader`` would return ``(None, None)``).
@@ -127,7 +130,9 @@ def decoded_frames(path: str, depth: int = 4, workers: int = 2,
     Raises:
         DecoderError: OpenCV cannot open the video, or a decoding process died.
     """
-    slot_bytes = _frame_bytes(path)
+    slot_bytes, mjpeg = _probe(path)
+    if not mjpeg:
+        workers = 1  # a child would decode the others' frames too, to pass over them
     if not slot_bytes or _shm_free() < 2 * workers * depth * slot_bytes:
         # The header does not say the size, or /dev/shm is too small (a container's 64 MB):
         # a child writing past what it can hold would die of SIGBUS. Decode here instead.

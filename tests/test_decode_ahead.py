@@ -7,6 +7,7 @@ from __future__ import annotations
 import multiprocessing as mp
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -53,6 +54,26 @@ def test_the_same_frames_in_the_same_order(tmp_path: Path, workers: int) -> None
             assert gi is None and wi is None  # the packet that does not decode
         else:
             assert gi is not None and wi is not None and np.array_equal(gi, wi), k
+
+
+def test_a_video_that_is_not_mjpeg_has_one_child(tmp_path: Path) -> None:
+    path = tmp_path / "v.mp4"
+    rng = np.random.default_rng(2)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), 15.0, (320, 240))
+    for _ in range(12):
+        w.write(rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    w.release()
+    want = _read_all(path)
+    frames = decoded_frames(str(path), depth=2, workers=2)
+    try:
+        got = [next(frames)]
+        # One child decodes them all: two would each decode every frame to pass over half.
+        assert _decoders() == ["evls-decoder-0"]
+        got.extend(frames)
+    finally:
+        frames.close()
+    assert len(got) == len(want) == 12
+    assert all(np.array_equal(g, w) for (g, _), (w, _) in zip(got, want, strict=True))
 
 
 def test_leaving_early_stops_the_children(tmp_path: Path) -> None:
