@@ -122,10 +122,11 @@ def decoded_frames(path: str, depth: int = 4, workers: int = 2,
     """What :meth:`VideoReader.read` gives, frame by frame, decoded ahead in child processes.
 
     Frame ``k`` is decoded by child ``k mod workers`` (each reads past the others' packets
-    undecoded; a video that is not MJPEG has one child), ``depth`` frames ahead each: copying a frame through shared memory costs ~1 ms
-    a side, so one child would fall behind its ~5 ms of decoding; two keep up with a replay
-    on two cores. Yields ``(image, jpeg)`` per frame, ``(None, jpeg)`` for a packet that does
-    not decode, and ends where the video ends (``VideoReader`` would return ``(None, None)``).
+    undecoded; a video that is not MJPEG has one child), ``depth`` frames ahead each: copying
+    a frame through shared memory costs ~1 ms a side, so one child would fall behind its ~5 ms
+    of decoding; two keep up with a replay on two cores. Yields ``(image, jpeg)`` per frame,
+    ``(None, jpeg)`` for a packet that does not decode, and ends where the video ends
+    (``VideoReader`` would return ``(None, None)``).
 
     Raises:
         DecoderError: OpenCV cannot open the video, or a decoding process died.

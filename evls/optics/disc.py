@@ -146,6 +146,28 @@ def find_disc_candidates(image_bgr: npt.NDArray[np.generic], *, min_radius_px: f
     return out
 
 
+_DISC_IMAGES: dict[tuple[int, tuple[float, ...], float],
+                   tuple[RefractiveCamera, tuple[FloatArray, float, FloatArray]]] = {}
+"""disc_image's answers for the camera in use (start-up refines the same eight discs on 20
+frames with one camera guess: 8 predictions of 7 neighbours each per frame, all the same)."""
+
+
+def _disc_image_of(camera: RefractiveCamera, world: FloatArray, diameter_m: float,
+                   ) -> tuple[FloatArray, float, FloatArray]:
+    """:func:`disc_image`, remembered per camera object (read-only arrays)."""
+    key = (id(camera), tuple(float(v) for v in world), float(diameter_m))
+    hit = _DISC_IMAGES.get(key)
+    if hit is not None and hit[0] is camera:  # the very object: an id is reused after GC
+        return hit[1]
+    b, area, c = disc_image(camera, world, diameter_m)
+    b.setflags(write=False)
+    c.setflags(write=False)
+    if len(_DISC_IMAGES) >= 256:
+        _DISC_IMAGES.clear()
+    _DISC_IMAGES[key] = (camera, (b, area, c))
+    return b, area, c
+
+
 def disc_image(camera: RefractiveCamera, marker_world: npt.ArrayLike, diameter_m: float,
                ) -> tuple[FloatArray, float, FloatArray]:
     """The predicted image of a horizontal disc: boundary polygon, area and area centroid.
@@ -241,7 +263,7 @@ def refine_disc(
         cam = dataclasses.replace(cam, n=float(n))
     pred: tuple[FloatArray, float, FloatArray] | None = None
     if cam is not None:
-        pred = disc_image(cam, world, diameter_m)
+        pred = _disc_image_of(cam, world, diameter_m)
         if not np.all(np.isfinite(pred[0])):
             pred = None
     # Window: the click's search radius plus a whole disc either way (its expected radius
@@ -319,7 +341,7 @@ def refine_disc(
         o = np.asarray(ow, dtype=np.float64).ravel()[:3]
         if np.allclose(o, world):
             continue
-        b = disc_image(cam, o, od)[0]
+        b = _disc_image_of(cam, o, od)[0]
         if np.all(np.isfinite(b)) and _bbox_overlaps(b, x0, y0, x1, y1):
             polys.append((b, bool(o[2] > world[2])))
     # Start: an isolated blob of the predicted size tells the offset at once; a merged or
