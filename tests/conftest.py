@@ -26,17 +26,24 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
                  "--disable-sync"]
 
 
+def simulate_dive(out: Path, scenario: str, seed: int, duration: float, size: str,
+                  *more: str) -> Path:
+    """``evls simulate`` into ``out`` in a real process (it must succeed); the dive folder."""
+    r = subprocess.run([sys.executable, "-m", "evls", "simulate", "--out", str(out),
+                        "--scenario", scenario, "--seed", str(seed), "--duration",
+                        str(duration), "--size", size, *more], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "frames" in r.stdout
+    return out
+
+
 @pytest.fixture(scope="session")
 def calib_dive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A clean 1920×1080 dive at 5 fps, 30 s long: the vehicle never crosses a marker.
     Full resolution because the disc refinement reaches ~0.1 px there (0.2–0.4 px at 960×540,
     where the discs are 25 px across)."""
-    out = tmp_path_factory.mktemp("calib-dive") / "d"
-    r = subprocess.run([sys.executable, "-m", "evls", "simulate", "--out", str(out),
-                        "--scenario", "clean", "--seed", "4", "--duration", "30", "--fps", "5",
-                        "--size", "1920x1080"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    return out
+    return simulate_dive(tmp_path_factory.mktemp("calib-dive") / "d", "clean", 4, 30,
+                         "1920x1080", "--fps", "5")
 
 
 def truth_markers(dive: Path) -> list[MarkerSpec]:
@@ -103,9 +110,4 @@ async def browser() -> AsyncIterator[Any]:
 def small_dive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An 8 s clean dive at 960×540 with truth (simulated once per session; treat as read-only:
     copy it before damaging it)."""
-    out = tmp_path_factory.mktemp("small-dive") / "d"
-    r = subprocess.run([sys.executable, "-m", "evls", "simulate", "--out", str(out),
-                        "--scenario", "clean", "--seed", "8", "--duration", "8", "--size",
-                        "960x540"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    return out
+    return simulate_dive(tmp_path_factory.mktemp("small-dive") / "d", "clean", 8, 8, "960x540")

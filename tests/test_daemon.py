@@ -8,8 +8,6 @@ from __future__ import annotations
 import asyncio
 import csv
 import math
-import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -27,14 +25,10 @@ from evls.sim.emulate import DiveEmulator, Endpoints
 pytestmark = pytest.mark.timeout(180)
 
 
-@pytest.fixture(scope="module")
-def dive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("dive") / "d"
-    r = subprocess.run([sys.executable, "-m", "evls", "simulate", "--out", str(out),
-                        "--scenario", "clean", "--seed", "8", "--duration", "8", "--size",
-                        "960x540"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    return out
+@pytest.fixture
+def dive(small_dive: Path) -> Path:
+    """The session's 8 s clean 960×540 dive (read only here)."""
+    return small_dive
 
 
 def _config(dive: Path, ep: Endpoints, rec: Path) -> Config:

@@ -5,13 +5,12 @@ fixes marked ``lost``, recovery when frames return."""
 from __future__ import annotations
 
 import asyncio
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import simulate_dive
 from waiting import until
 
 from evls.app import Daemon
@@ -89,12 +88,7 @@ async def test_live_camera_through_a_stall_black_frames_and_a_disappearance() ->
 
 @pytest.fixture(scope="module")
 def dive16(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("dive16") / "d"
-    r = subprocess.run([sys.executable, "-m", "evls", "simulate", "--out", str(out),
-                        "--scenario", "clean", "--seed", "9", "--duration", "16", "--size",
-                        "640x360"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    return out
+    return simulate_dive(tmp_path_factory.mktemp("dive16") / "d", "clean", 9, 16, "640x360")
 
 
 def _config(dive: Path, ep: Endpoints, camera_url: str, rec: Path) -> Config:

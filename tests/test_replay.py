@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import simulate_dive
 
 from evls.outputs import read_poses_csv
 
@@ -22,11 +23,7 @@ def _run(*args: str) -> subprocess.CompletedProcess[str]:
 
 @pytest.fixture(scope="module")
 def occluded(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("dives") / "occ"
-    r = _run("simulate", "--out", str(out), "--scenario", "occluded", "--seed", "12",
-             "--duration", "14", "--size", "960x540")
-    assert r.returncode == 0, r.stderr
-    return out
+    return simulate_dive(tmp_path_factory.mktemp("dives") / "occ", "occluded", 12, 14, "960x540")
 
 
 def _replay(dive: Path, out: Path, *extra: str) -> None:

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import socket
-import subprocess
-import sys
 import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import simulate_dive
 from test_viewer import WireClient, cloud_state
 
 from evls.config import Config, ViewerConfig, load_config
@@ -22,12 +21,7 @@ pytestmark = pytest.mark.timeout(180)
 
 @pytest.fixture(scope="module")
 def dive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("dive") / "d"
-    r = subprocess.run([sys.executable, "-m", "evls", "simulate", "--out", str(out),
-                        "--scenario", "clean", "--seed", "9", "--duration", "4", "--size",
-                        "640x360"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    return out
+    return simulate_dive(tmp_path_factory.mktemp("dive") / "d", "clean", 9, 4, "640x360")
 
 
 def _cfg(dive: Path) -> Config:

@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import simulate_dive
 
 from evls.calibration import load_calibration
 from evls.config import load_config
@@ -22,12 +23,7 @@ from evls.wire.nmea import DepthSentence, NmeaError, parse_line
 
 def _simulate(out: Path, scenario: str, seed: int, duration: float = 3.0,
               size: str = "960x540") -> Path:
-    r = subprocess.run([sys.executable, "-m", "evls", "simulate", "--out", str(out), "--scenario",
-                        scenario, "--seed", str(seed), "--duration", str(duration), "--size",
-                        size], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert "frames" in r.stdout
-    return out
+    return simulate_dive(out, scenario, seed, duration, size)
 
 
 @pytest.fixture(scope="module")
