@@ -33,7 +33,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -55,6 +55,7 @@ PAPER_RADIUS_PX = 60
 
 
 Truth = tuple[FloatArray, FloatArray]
+P = TypeVar("P", bound=tuple[Any, ...])  # one pass of a method: (ms per frame, ...)
 
 
 def render_frames(scenario: str, seed: int, n: int, fps: float,
@@ -188,21 +189,16 @@ def main(argv: list[str] | None = None) -> int:
             paper_ms.append(ms_since(t1))
         return paper_ms, res
 
-    def best(old: Any, new: Any) -> Any:
-        """The pass with the lower median time (its first item)."""
-        return new if old is None or statistics.median(new[0]) < statistics.median(old[0]) \
-            else old
+    def best(passes: list[P]) -> P:
+        """The pass with the lowest median time (its first item)."""
+        return min(passes, key=lambda p: statistics.median(p[0]))
 
-    tracked = acquired = paper = paper_full = None
-    for _ in range(args.passes):
-        tracked = best(tracked, track_pass())
-        paper = best(paper, paper_pass(True))
-        paper_full = best(paper_full, paper_pass(False))
-        acquired = best(acquired, acquire_pass())
-    track_ms, first_ms, dets = tracked
-    acq_ms, acq_dets = acquired
-    paper_ms, paper_res = paper
-    paper_full_ms = paper_full[0]
+    runs = [(track_pass(), paper_pass(True), paper_pass(False), acquire_pass())
+            for _ in range(args.passes)]
+    track_ms, first_ms, dets = best([r[0] for r in runs])
+    paper_ms, paper_res = best([r[1] for r in runs])
+    paper_full_ms = best([r[2] for r in runs])[0]
+    acq_ms, acq_dets = best([r[3] for r in runs])
     paper_err = [float(np.hypot(*(p - tr))) for (r, g), tru in zip(paper_res, truth, strict=True)
                  for p, tr in ((r, tru[0]), (g, tru[1])) if p is not None]
 

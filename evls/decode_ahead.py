@@ -62,12 +62,13 @@ def _serve(path: str, shm_name: str, slot_bytes: int, depth: int, part: int, par
             img, jpeg = cap.read()
             for _ in range(parts - 1):  # the other children's frames, undecoded
                 cap.skip()
+            if img is None and jpeg is None:
+                conn.send(("end",))
+                return
             if img is None:
-                conn.send(("end",) if jpeg is None else ("undecodable", jpeg))
-                if jpeg is None:
-                    return
+                conn.send(("undecodable", jpeg))
                 continue
-            if img.nbytes <= slot_bytes and img.flags.c_contiguous:
+            if img.nbytes <= slot_bytes:
                 view = np.ndarray(img.shape, np.uint8, buffer=shm.buf,
                                   offset=slot * slot_bytes)
                 view[...] = img
@@ -148,13 +149,13 @@ def decoded_frames(path: str, depth: int = 4, workers: int = 2,
             shm = shared_memory.SharedMemory(create=True, size=slot_bytes * depth)
             shms.append(shm)
             parent, child = ctx.Pipe()
-            conns.append(parent)
             proc = ctx.Process(target=_serve, args=(path, shm.name, slot_bytes, depth, part,
                                                     workers, child),
                                name=f"evls-decoder-{part}", daemon=True)
             proc.start()
-            procs.append(proc)
             child.close()
+            conns.append(parent)  # with its process, so the two lists pair up below
+            procs.append(proc)
         k = 0
         while True:
             part = k % workers
